@@ -15,3 +15,24 @@ def robot_model():
     from mjx_guidedog import robot
 
     return robot.default_robot()
+
+
+@pytest.fixture(scope="session")
+def plain_env():
+    """Pre-training env (no perturbation, no DR), 8 envs, jitted once for the session."""
+    from mjx_guidedog.env import BatchedEnv, EnvConfig, GuideDogEnv
+
+    env = GuideDogEnv(EnvConfig(), num_envs=8)
+    return env, BatchedEnv(env, 8)
+
+
+@pytest.fixture(scope="session")
+def full_env():
+    """Both perturbations + domain randomisation + the optional extra inputs, 8 envs."""
+    from mjx_guidedog.env import (BatchedEnv, EnvConfig, GuideDogEnv, ObsConfig, PerturbConfig,
+                                  RandomizationConfig)
+
+    cfg = EnvConfig(perturb=PerturbConfig(mode="both"), dr=RandomizationConfig(enabled=True),
+                    obs=ObsConfig(classifier_input=True, command_input=True))
+    env = GuideDogEnv(cfg, num_envs=8)
+    return env, BatchedEnv(env, 8)

@@ -10,8 +10,8 @@
   <compiler angle="radian" autolimits="true"/>
 
   <!-- MJX tuning (README.md): Euler, Newton with 1 iteration / 5 line-search steps, pyramidal cone.
-       timestep is the environment's sim_dt; the control loop runs 10 substeps per policy step. -->
-  <option timestep="0.0033" integrator="Euler" cone="pyramidal" solver="Newton"
+       timestep is the environment's sim_dt; the control loop runs 15 substeps per policy step. -->
+  <option timestep="0.0022" integrator="Euler" cone="pyramidal" solver="Newton"
           iterations="1" ls_iterations="5">
     <flag eulerdamp="disable"/>
   </option>

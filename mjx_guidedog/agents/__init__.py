@@ -1,0 +1,1 @@
+"""Learning agents: networks, observation normaliser, REDQ, replay buffer, classifier, residual."""

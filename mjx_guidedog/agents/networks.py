@@ -1,0 +1,87 @@
+"""Actor and critic networks (REFERENCE §8: MLP [512, 256] ReLU, as FT).
+
+Actor: obs (normalised) -> MLP -> (mean, log_std) of a tanh-squashed Gaussian over the 12
+normalised actions (SAC / REDQ proper). The deterministic policy is tanh(mean); FT's variant uses
+the same network with a fixed exploration std instead of log_std. The deployment loop (C) runs
+exactly `deterministic_action`: dense layers with ReLU, then tanh of the first `action_dim` outputs.
+
+Critic: (obs, action) -> MLP -> Q. The REDQ ensemble is N critics with STACKED parameters (leading
+axis N) applied with `jax.vmap` (one fused computation over heads), never a Python list.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        for i, h in enumerate(self.hidden):
+            x = nn.relu(nn.Dense(h, name=f"dense_{i}")(x))
+        return nn.Dense(self.out, name=f"dense_{len(self.hidden)}")(x)
+
+
+class Actor(nn.Module):
+    hidden: Sequence[int] = (512, 256)
+    action_dim: int = 12
+
+    @nn.compact
+    def __call__(self, obs):
+        out = MLP(self.hidden, 2 * self.action_dim, name="mlp")(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        # smooth squash of log_std into [LOG_STD_MIN, LOG_STD_MAX]
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(log_std) + 1.0)
+        return mean, log_std
+
+
+class Critic(nn.Module):
+    hidden: Sequence[int] = (512, 256)
+
+    @nn.compact
+    def __call__(self, obs, action):
+        return MLP(self.hidden, 1, name="mlp")(jnp.concatenate([obs, action], -1))[..., 0]
+
+
+def deterministic_action(actor: Actor, params, obs_norm):
+    mean, _ = actor.apply(params, obs_norm)
+    return jnp.tanh(mean)
+
+
+def sample_action(actor: Actor, params, obs_norm, key):
+    """Reparameterised tanh-Gaussian sample and its log-probability (with the tanh correction)."""
+    mean, log_std = actor.apply(params, obs_norm)
+    std = jnp.exp(log_std)
+    eps = jax.random.normal(key, mean.shape)
+    pre = mean + std * eps
+    a = jnp.tanh(pre)
+    logp = jnp.sum(-0.5 * eps**2 - log_std - 0.5 * jnp.log(2 * jnp.pi), -1)
+    # log det of tanh: sum log(1 - tanh^2), numerically stable form
+    logp -= jnp.sum(2.0 * (jnp.log(2.0) - pre - jax.nn.softplus(-2.0 * pre)), -1)
+    return a, logp
+
+
+def init_ensemble(critic: Critic, key, n: int, obs_dim: int, action_dim: int):
+    """N critics' parameters stacked along a leading axis (vmap over init)."""
+    keys = jax.random.split(key, n)
+    return jax.vmap(lambda k: critic.init(k, jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))))(keys)
+
+
+def ensemble_apply(critic: Critic, stacked_params, obs, action):
+    """(N, batch) Q-values of all heads in one vmapped computation."""
+    return jax.vmap(lambda p: critic.apply(p, obs, action))(stacked_params)
+
+
+def dense_layers(params) -> list[tuple[jax.Array, jax.Array]]:
+    """The actor's (kernel (in, out), bias (out,)) per dense layer, input to output: the export."""
+    mlp = params["params"]["mlp"]
+    return [(mlp[f"dense_{i}"]["kernel"], mlp[f"dense_{i}"]["bias"]) for i in range(len(mlp))]

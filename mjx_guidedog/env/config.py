@@ -1,0 +1,185 @@
+"""Environment configuration: control pipeline, reward, episodes, perturbations, randomisation.
+
+All numbers with their units; defaults follow REFERENCE §2-§7 (FT / the paper) unless a comment
+says the value is a modelling choice of ours. Frozen dataclasses: use `mjx_guidedog.config.override`
+or `dataclasses.replace` to change them, never mutate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+PerturbMode = Literal["none", "gait", "random", "both", "feedback"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlConfig:
+    # Physics step (s) and substeps per policy step. 0.0022 s x 15 = 0.033 s, i.e. FT's 30.3 Hz
+    # control rate with 2.2x fewer physics steps than FT's 0.001 s x 33. The coarser 0.0033 x 10
+    # shortens open-loop replay of the clip (the explicit PD at 300 Hz damps less); 0.0022 x 15
+    # behaves like FT's 1 kHz step: experiments/sim_dt_stability.md.
+    sim_dt: float = 0.0022
+    n_substeps: int = 15
+    filter_cutoff_hz: float = 3.0  # 2nd-order Butterworth low-pass on the joint targets
+    max_target_delta: float = 0.2  # rad: targets are clipped to +-0.2 rad of the current angle
+    latency: float = 0.002  # s observation delay (FT default); randomised when dr.enabled
+
+    @property
+    def ctrl_dt(self) -> float:
+        return self.sim_dt * self.n_substeps
+
+    def validate(self):
+        if self.sim_dt <= 0 or self.n_substeps < 1:
+            return "control.sim_dt must be > 0 and control.n_substeps >= 1"
+        if self.filter_cutoff_hz <= 0 or self.filter_cutoff_hz >= 0.5 / self.ctrl_dt:
+            return f"control.filter_cutoff_hz must be in (0, Nyquist={0.5 / self.ctrl_dt:.2f} Hz)"
+        if self.latency < 0:
+            return "control.latency must be >= 0"
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardConfig:
+    # Imitation weights (PAPER eq. 1) and error scales (FT = MI), REFERENCE §4.
+    w_pose: float = 0.5
+    w_joint_vel: float = 0.05
+    w_end_effector: float = 0.2
+    w_root_pose: float = 0.15
+    w_root_vel: float = 0.1
+    # Fine-tune terms (PAPER eq. 2-4); 0 in pre-training.
+    w_force: float = 0.0
+    w_height: float = 0.0
+    k_pose: float = 5.0
+    k_joint_vel: float = 0.1
+    k_end_effector: float = 40.0
+    k_root_pose: float = 20.0
+    k_root_vel: float = 2.0
+    # The paper does not give lambda. Our choice: one lambda per term so that a typical
+    # deviation gives exp(-1): 12-joint torque deviation of ~10 N m in norm (1/100 per (N m)^2),
+    # torso height deviation of 5 cm (1/0.0025 per m^2).
+    force_lambda: float = 0.01
+    height_lambda: float = 400.0
+
+    def validate(self):
+        ks = (self.k_pose, self.k_joint_vel, self.k_end_effector, self.k_root_pose, self.k_root_vel,
+              self.force_lambda, self.height_lambda)
+        if min(ks) < 0:
+            return "reward scales and lambdas must be >= 0"
+        return None
+
+    @property
+    def max_step_reward(self) -> float:
+        """Largest possible reward per step (every term = 1): normalises returns."""
+        return (self.w_pose + self.w_joint_vel + self.w_end_effector + self.w_root_pose
+                + self.w_root_vel + self.w_force + self.w_height)
+
+
+FINETUNE_REWARD = RewardConfig(w_pose=0.45, w_joint_vel=0.04, w_end_effector=0.2, w_root_pose=0.15,
+                               w_root_vel=0.1, w_force=0.05, w_height=0.01)
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeConfig:
+    max_steps: int = 600  # control steps (19.8 s), FT evaluation length
+    # Length curriculum (FT): the time limit grows from `curriculum_start` to `max_steps` with a
+    # cubic schedule over `curriculum_env_steps` total env steps. Off for evaluation.
+    curriculum: bool = False
+    curriculum_start: int = 50
+    curriculum_env_steps: int = 2_000_000
+    warmup_s: float = 0.3  # s of PD on the default pose before the episode (settled once, see env)
+    start_phase_max_s: float = 0.3  # reference start phase ~ U(0, this) s
+    max_root_pos_error: float = 1.0  # m
+    max_root_rot_error: float = 1.5707963  # rad (pi/2)
+    joint_limit_margin: float = 0.02  # rad beyond the limit ends the episode
+    # Non-foot ground contact (feet-only collisions in the MJCF): a trunk-box corner below
+    # `trunk_clearance` m or a knee/hip point below `link_clearance` m counts as touching the ground.
+    trunk_clearance: float = 0.01
+    link_clearance: float = 0.02
+    max_joint_vel: float = 100.0  # rad/s; beyond it (or NaN/Inf) the state counts as exploded
+
+    def validate(self):
+        if self.max_steps < 1 or self.curriculum_start < 1:
+            return "episode.max_steps and episode.curriculum_start must be >= 1"
+        if self.start_phase_max_s < 0:
+            return "episode.start_phase_max_s must be >= 0"
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class PerturbConfig:
+    mode: PerturbMode = "none"
+    # Intervals: a perturbation is on for U(on_s) seconds, then off for U(off_s), repeatedly.
+    gait_on_s: tuple[float, float] = (2.0, 6.0)
+    gait_off_s: tuple[float, float] = (1.0, 3.0)
+    push_on_s: tuple[float, float] = (0.1, 1.5)
+    push_off_s: tuple[float, float] = (0.5, 3.0)
+    feedback_on_s: tuple[float, float] = (1.5, 3.5)
+    feedback_off_s: tuple[float, float] = (1.0, 3.0)
+    # Human gait force at the handle: F = gain x mass x a(t) (mjx_guidedog.gait.force); gain x
+    # (this factor) scales it for robustness sweeps. "train" people in training, "heldout" in eval.
+    gait_split: str = "train"
+    gait_gain_scale: float = 1.0
+    # Random push on a random robot body (trunk, hips, thighs, calves): magnitude ~ U(push_force_n)
+    # N, uniform random direction, capped at push_force_n[1]. The band overlaps the gait force's
+    # so that force size alone cannot tell a push from a person.
+    push_force_n: tuple[float, float] = (5.0, 40.0)
+    # Feedback force at the handle (fine-tuning): pull back (slow down), push forward, twist left,
+    # twist right (a lateral force at the handle: the handle is 0.30 m behind the trunk, so it turns
+    # the robot). Magnitude ~ U(feedback_force_n) N with a `feedback_ramp_s` s linear ramp.
+    feedback_force_n: tuple[float, float] = (10.0, 30.0)
+    feedback_ramp_s: float = 0.3
+
+    def validate(self):
+        for name in ("gait_on_s", "gait_off_s", "push_on_s", "push_off_s", "feedback_on_s",
+                     "feedback_off_s", "push_force_n", "feedback_force_n"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                return f"perturb.{name} must be [low, high] with 0 <= low <= high"
+        if self.gait_split not in ("train", "heldout", "all"):
+            return "perturb.gait_split must be train, heldout or all"
+        if self.gait_gain_scale < 0:
+            return "perturb.gait_gain_scale must be >= 0"
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomizationConfig:
+    """Domain randomisation (REFERENCE §7), uniform, drawn once per episode at reset."""
+
+    enabled: bool = False
+    trunk_mass: tuple[float, float] = (0.8, 1.2)  # ratio
+    leg_mass: tuple[float, float] = (0.8, 1.2)  # ratio, one draw for all leg bodies
+    trunk_inertia: tuple[float, float] = (0.5, 1.5)  # ratio
+    leg_inertia: tuple[float, float] = (0.5, 1.5)  # ratio
+    motor_strength: tuple[float, float] = (0.8, 1.2)  # ratio per motor
+    latency: tuple[float, float] = (0.0, 0.04)  # s
+    foot_friction: tuple[float, float] = (0.5, 1.25)  # sliding friction coefficient
+
+    def validate(self):
+        for name in ("trunk_mass", "leg_mass", "trunk_inertia", "leg_inertia", "motor_strength",
+                     "latency", "foot_friction"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                return f"dr.{name} must be [low, high] with 0 <= low <= high"
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class ObsConfig:
+    # Extra inputs appended after the 160-D pre-training layout (which never changes):
+    classifier_input: bool = False  # 1 value: P(human / feedback force present), set by the agent
+    command_input: bool = False  # 4 values: one-hot feedback intent (zeros when none)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    control: ControlConfig = ControlConfig()
+    reward: RewardConfig = RewardConfig()
+    episode: EpisodeConfig = EpisodeConfig()
+    perturb: PerturbConfig = PerturbConfig()
+    dr: RandomizationConfig = RandomizationConfig()
+    obs: ObsConfig = ObsConfig()
+    # Files: empty strings mean the project's own (assets/a1_mjcf/scene.xml, the generated clip).
+    model_file: str = ""
+    motion_file: str = ""

@@ -1,0 +1,466 @@
+"""The MJX guide-dog environment: pure `reset(key) -> State`, `step(State, action) -> State`.
+
+A Unitree A1 with a rigid harness imitates a reference pace clip (PAPER III, FT) under external
+perturbations (human gait force at the handle, random pushes, feedback forces) and domain
+randomisation. One env is written here and vmapped (`BatchedEnv`); everything the step needs lives
+in the brax-style `State` (brax.envs.base.State), so brax wrappers apply:
+
+  state.pipeline_state   mjx.Data
+  state.obs              (obs_size,) float32, 160-D pre-training layout (+ optional extras)
+  state.reward/done      scalars; done = failure or time limit
+  state.metrics          per-step scalars: reward/<term>, forward_speed, handle_force, ...
+  state.info             rng, steps, truncation (1 = time limit), last_obs (the true next
+                         observation when the env was auto-reset), env (EnvExtras, typed)
+
+Finished envs reset inside `step` (auto-reset), so a trainer can `lax.scan` over steps. On a
+reset, `obs` is the new episode's first observation and `info['last_obs']` the observation the
+finished episode ended in: time-limit endings (truncation = 1) bootstrap from it, failures do not.
+
+Design choices (see README "Environment"):
+- The 0.3 s warm-up on the default pose (FT) is simulated once, in C MuJoCo at construction, on the
+  nominal model; every episode starts from that settled state, so a reset costs no physics.
+- The reference is re-anchored (x, y and heading) to the robot at reset and at each cycle wrap.
+- Non-foot ground contact is detected geometrically (feet-only collisions): a trunk-box corner or
+  a knee below its clearance height.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from brax.envs.base import Env, State
+from mujoco import mjx
+
+from .. import quat as Q
+from .. import robot
+from ..motion import clip as motion
+from . import control, perturbations, randomization, rewards
+from .config import EnvConfig
+
+# Observation layout (REFERENCE §3). History groups (newest first, 3 steps each):
+HISTORY = 3
+SENSOR_DIM = 16  # 12 joint angles + roll, pitch, roll rate, pitch rate
+FUTURE_STEPS = (1, 2, 10, 30)  # reference frames ahead, in control steps
+FRAME_DIM = 19  # relative root position 3 + heading-free root quaternion 4 + 12 joints
+FAIL_CAUSES = ("contact", "root_pos", "root_rot", "joint_limit", "unstable")
+BASE_OBS_DIM = HISTORY * (12 + 4 + 12) + len(FUTURE_STEPS) * FRAME_DIM  # = 160
+
+
+@flax.struct.dataclass
+class Anchor:
+    """Maps clip coordinates to the world: world = robot_xy + Rz(dyaw) (clip_xy - clip_xy0)."""
+
+    robot_xy: jax.Array  # (2,)
+    clip_xy: jax.Array  # (2,)
+    dyaw: jax.Array  # ()
+    cycle: jax.Array  # () int32: the clip cycle this anchor was set in
+
+
+@flax.struct.dataclass
+class EnvExtras:
+    step_count: jax.Array  # () int32, steps since creation (not reset): drives the curriculum
+    episode_limit: jax.Array  # () int32 time limit of this episode (control steps)
+    t_ref0: jax.Array  # () s, the clip time at the episode start (random start phase)
+    anchor: Anchor
+    filt: control.FilterState
+    prev_target: jax.Array  # (12,) filtered target at the previous control step (rad)
+    action_hist: jax.Array  # (3, 12) absolute joint targets before filtering, newest first
+    sensor_ring: jax.Array  # (L, 16) sensor readings at the physics rate, newest first
+    sensor_hist: jax.Array  # (3, 16) delayed readings seen by the policy, newest first
+    torque: jax.Array  # (12,) joint torque averaged over the last control step (N m)
+    torque_last: jax.Array  # (12,) joint torque of the last physics substep (N m)
+    handle_force: jax.Array  # (3,) world force applied at the handle during the last step (N)
+    perturb: perturbations.PerturbState
+    dr: randomization.DRParams
+    ep_return: jax.Array  # () running return of the current episode
+    classifier: jax.Array  # () optional observation input, written by the agent
+
+
+def _strong(tree):
+    """Drop JAX's weak types so reset and step return identical pytree types (no retracing when a
+    jitted step is fed the output of reset, then its own output)."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
+
+
+def _rz2(yaw, v):
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
+class GuideDogEnv(Env):
+    """One env; vmap it (or use BatchedEnv). Static configuration is held on the instance."""
+
+    def __init__(self, cfg: EnvConfig = EnvConfig(), num_envs: int = 1, gait_bank=None, clip=None):
+        self.cfg = cfg
+        self.num_envs = int(num_envs)  # used only to turn per-env step counts into env steps
+        cc = cfg.control
+        model = robot.load_model(cfg.model_file or None)
+        model.opt.timestep = cc.sim_dt
+        self.mj_model = model
+        self.spec = spec = robot.robot_spec(model, cfg.model_file or None)
+        self.mx = mjx.put_model(model)
+        self.ctrl_dt = cc.ctrl_dt
+        self.n_substeps = cc.n_substeps
+        if clip is None:
+            from ..motion import default_clip_path
+
+            clip = motion.load_clip(cfg.motion_file or default_clip_path())
+        self.clip = clip
+        self.clip_duration = motion.duration(clip)
+        # gait force bank (only loaded when a mode uses it)
+        gain, mask = 0.0, np.zeros(3)
+        if cfg.perturb.mode in ("gait", "both"):
+            from .. import gait
+
+            if gait_bank is None:
+                gait_bank = gait.load_bank(cfg.perturb.gait_split, dt=self.ctrl_dt)
+            gain, mask = gait.DEFAULT_GAIN, gait.DEFAULT_MASK
+        push_bodies = np.concatenate([[spec.trunk_body], spec.hip_bodies, spec.thigh_bodies, spec.calf_bodies])
+        self.perturber = perturbations.Perturber(cfg.perturb, self.ctrl_dt, gait_bank, gain, mask,
+                                                 push_bodies)
+        self.randomizer = randomization.Randomizer(model, spec, cfg.dr, cc.latency)
+        b, a = control.butterworth2(cc.filter_cutoff_hz, 1.0 / self.ctrl_dt)
+        self.filt_b, self.filt_a = jnp.asarray(b, jnp.float32), jnp.asarray(a, jnp.float32)
+        max_latency = max(cc.latency, cfg.dr.latency[1] if cfg.dr.enabled else 0.0)
+        self.ring_len = int(math.ceil(max_latency / cc.sim_dt)) + 2
+        # static arrays (numpy constants fold into the graph)
+        self.qadr = np.asarray(spec.qpos_adr)
+        self.dadr = np.asarray(spec.dof_adr)
+        self.act = np.asarray(spec.actuator_ids)
+        self.lower, self.upper = spec.lower.astype(np.float32), spec.upper.astype(np.float32)
+        self.kp, self.kd = robot.KP.astype(np.float32), robot.KD.astype(np.float32)
+        self.handle_local = model.site_pos[spec.handle_site].astype(np.float32)  # in harness frame
+        assert np.allclose(model.body_pos[spec.harness_body], 0) and model.body_parentid[spec.harness_body] == spec.trunk_body
+        self.harness_com_local = model.body_ipos[spec.harness_body].astype(np.float32)
+        hs = spec.trunk_half_size
+        self.trunk_corners = np.array([[sx * hs[0], sy * hs[1], sz * hs[2]] for sx in (-1, 1)
+                                       for sy in (-1, 1) for sz in (-1, 1)], np.float32)
+        self._settle(cfg.episode.warmup_s)
+
+    # ------------------------------------------------------------------------------------ setup
+    def _settle(self, warmup_s: float):
+        """Warm-up once: PD on the default pose for warmup_s in C MuJoCo (nominal model)."""
+        m, spec = self.mj_model, self.spec
+        d = mujoco.MjData(m)
+        d.qpos[:] = m.key_qpos[0] if m.nkey else d.qpos
+        d.qpos[spec.qpos_adr] = robot.DEFAULT_POSE
+        d.qpos[2] = spec.standing_height
+        mujoco.mj_forward(m, d)
+        for _ in range(int(round(warmup_s / m.opt.timestep))):
+            q, qd = d.qpos[spec.qpos_adr], d.qvel[spec.dof_adr]
+            tau = np.clip(robot.KP * (robot.DEFAULT_POSE - q) - robot.KD * qd, -robot.TORQUE_LIMIT, robot.TORQUE_LIMIT)
+            d.ctrl[spec.actuator_ids] = tau
+            mujoco.mj_step(m, d)
+        d.qpos[0:2] = 0.0  # start at the origin, heading +x
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        self.init_qpos = d.qpos.astype(np.float32).copy()
+        self.init_torque = np.clip(robot.KP * (robot.DEFAULT_POSE - d.qpos[spec.qpos_adr]),
+                                   -robot.TORQUE_LIMIT, robot.TORQUE_LIMIT).astype(np.float32)
+        self.data0 = mjx.put_data(m, d)
+
+    @property
+    def observation_size(self) -> int:
+        o = self.cfg.obs
+        return BASE_OBS_DIM + (1 if o.classifier_input else 0) + (perturbations.NUM_INTENTS if o.command_input else 0)
+
+    @property
+    def action_size(self) -> int:
+        return 12
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    # ------------------------------------------------------------------------------- reference
+    def reference(self, ex: EnvExtras, t_clip) -> motion.RefFrame:
+        """The reference at clip time(s) t_clip in world coordinates (anchored)."""
+        f = motion.frame_at(self.clip, t_clip)
+        a = ex.anchor
+        xy = a.robot_xy + _rz2(a.dyaw, f.root_pos[..., :2] - a.clip_xy)
+        turn = Q.from_yaw(a.dyaw)
+        return motion.RefFrame(
+            root_pos=jnp.concatenate([xy, f.root_pos[..., 2:]], -1),
+            root_quat=Q.mul(turn, f.root_quat),
+            joints=f.joints,
+            root_lin_vel=Q.rotate(turn, f.root_lin_vel),
+            root_ang_vel=Q.rotate(turn, f.root_ang_vel),
+            joint_vel=f.joint_vel,
+        )
+
+    def _anchor(self, qpos, t_clip) -> Anchor:
+        f = motion.frame_at(self.clip, t_clip)
+        cycle = jnp.floor(t_clip / self.clip_duration).astype(jnp.int32)
+        return Anchor(robot_xy=qpos[0:2], clip_xy=f.root_pos[:2],
+                      dyaw=Q.yaw(qpos[3:7]) - Q.yaw(f.root_quat), cycle=cycle)
+
+    # ---------------------------------------------------------------------------- observation
+    def sensor(self, qpos, qvel) -> jax.Array:
+        """(16,) joint angles, IMU roll, pitch (rad), roll rate, pitch rate (rad/s, base frame)."""
+        rpy = robot.quat_to_rpy(qpos[3:7])
+        return jnp.concatenate([qpos[self.qadr], rpy[:2], qvel[3:5]])  # free-joint omega is local
+
+    def _delayed(self, ring, latency):
+        """The reading `latency` s ago from the physics-rate ring (newest first), interpolated."""
+        x = jnp.clip(latency / self.cfg.control.sim_dt, 0.0, self.ring_len - 1.001)
+        i = jnp.floor(x).astype(jnp.int32)
+        w = x - i
+        return (1 - w) * ring[i] + w * ring[i + 1]
+
+    def _obs(self, ex: EnvExtras, qpos, t_clip) -> jax.Array:
+        sh, ah = ex.sensor_hist, ex.action_hist
+        hist = [sh[:, :12].reshape(-1), sh[:, 12:].reshape(-1), ah.reshape(-1)]
+        ts = t_clip + jnp.asarray(FUTURE_STEPS, jnp.float32) * self.ctrl_dt
+        fut = self.reference(ex, ts)
+        now = self.reference(ex, t_clip)
+        yaw = Q.yaw(qpos[3:7])
+        inv_heading = Q.from_yaw(-yaw)
+        rel = Q.rotate(inv_heading, fut.root_pos - now.root_pos)
+        rot = Q.standardize(Q.mul(inv_heading, fut.root_quat))
+        frames = jnp.concatenate([rel, rot, fut.joints], -1).reshape(-1)
+        parts = hist + [frames]
+        if self.cfg.obs.classifier_input:
+            parts.append(ex.classifier[None])
+        if self.cfg.obs.command_input:
+            parts.append(self.perturber.command(ex.perturb))
+        return jnp.concatenate(parts).astype(jnp.float32)
+
+    # ------------------------------------------------------------------------------------ reset
+    def _episode_limit(self, step_count) -> jax.Array:
+        e = self.cfg.episode
+        if not e.curriculum:
+            return jnp.asarray(e.max_steps, jnp.int32)
+        p = jnp.clip(step_count.astype(jnp.float32) * self.num_envs / e.curriculum_env_steps, 0.0, 1.0)
+        return jnp.round(e.curriculum_start + (e.max_steps - e.curriculum_start) * p ** 3).astype(jnp.int32)
+
+    def reset(self, rng: jax.Array, step_count: jax.Array | int = 0, start_phase=None) -> State:
+        """A new episode from the settled default pose; the reference starts at `start_phase` s
+        into the clip (default: U(0, episode.start_phase_max_s))."""
+        k_dr, k_phase, k_pert, k_next = jax.random.split(rng, 4)
+        dr = self.randomizer.sample(k_dr)
+        data = self.data0
+        qpos, qvel = data.qpos, data.qvel
+        t0 = jax.random.uniform(k_phase, (), minval=0.0, maxval=self.cfg.episode.start_phase_max_s)
+        if start_phase is not None:
+            t0 = jnp.asarray(start_phase, jnp.float32)
+        q = qpos[self.qadr]
+        sens = self.sensor(qpos, qvel)
+        default = jnp.asarray(robot.DEFAULT_POSE, jnp.float32)
+        torque = jnp.asarray(self.init_torque)
+        step_count = jnp.asarray(step_count, jnp.int32)
+        ex = EnvExtras(
+            step_count=step_count,
+            episode_limit=self._episode_limit(step_count),
+            t_ref0=t0,
+            anchor=self._anchor(qpos, t0),
+            filt=control.filter_init(q),
+            prev_target=q,
+            action_hist=jnp.tile(default, (HISTORY, 1)),
+            sensor_ring=jnp.tile(sens, (self.ring_len, 1)),
+            sensor_hist=jnp.tile(sens, (HISTORY, 1)),
+            torque=torque,
+            torque_last=torque,
+            handle_force=jnp.zeros(3),
+            perturb=self.perturber.init(k_pert, torque, qpos[2]),
+            dr=dr,
+            ep_return=jnp.asarray(0.0),
+            classifier=jnp.asarray(0.0),
+        )
+        obs = self._obs(ex, qpos, t0)
+        zero = jnp.asarray(0.0)
+        metrics = {f"reward/{k}": zero for k in rewards.TERMS}
+        metrics.update({k: zero for k in ("forward_speed", "handle_force", "push_force", "fell",
+                                          "truncated", "unstable", "episode_return",
+                                          "episode_length", "label")})
+        metrics.update({f"fail/{k}": zero for k in FAIL_CAUSES})
+        info = {"rng": k_next, "steps": jnp.asarray(0, jnp.int32), "truncation": zero,
+                "last_obs": obs, "env": ex}
+        return _strong(State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics=metrics, info=info))
+
+    # ------------------------------------------------------------------------------------- step
+    def step(self, state: State, action: jax.Array) -> State:
+        ex: EnvExtras = state.info["env"]
+        data = state.pipeline_state
+        rng, k_pert, k_reset = jax.random.split(state.info["rng"], 3)
+        mx = randomization.apply(self.mx, ex.dr)
+        cc = self.cfg.control
+
+        # 1. external forces for this control step (zero-order hold)
+        root, rquat = data.qpos[0:3], data.qpos[3:7]
+        yaw = Q.yaw(rquat)
+        f_handle = self.perturber.handle_force(ex.perturb, yaw)
+        handle_w = root + Q.rotate(rquat, jnp.asarray(self.handle_local))
+        com_w = root + Q.rotate(rquat, jnp.asarray(self.harness_com_local))
+        xfrc = jnp.zeros((self.mj_model.nbody, 6)).at[self.spec.harness_body].add(
+            perturbations.wrench_at_point(f_handle, handle_w, com_w))
+        push_body, push_f = self.perturber.push_force(ex.perturb)
+        xfrc = xfrc.at[push_body, :3].add(push_f)
+        data = data.replace(xfrc_applied=xfrc)
+
+        # 2. control pipeline: action -> targets -> filter -> substeps of interpolation + PD
+        target = control.action_to_target(action)
+        filt, q_new = control.filter_step(ex.filt, target, self.filt_b, self.filt_a)
+        q_prev = ex.prev_target
+        strength = ex.dr.motor_strength
+
+        def substep(carry, i):
+            d, ring = carry
+            alpha = (i + 1.0) / self.n_substeps
+            q_star = q_prev + alpha * (q_new - q_prev)
+            tau = control.pd_torque(q_star, d.qpos[self.qadr], d.qvel[self.dadr], self.kp, self.kd,
+                                    self.lower, self.upper, cc.max_target_delta, strength,
+                                    robot.TORQUE_LIMIT)
+            d = d.replace(ctrl=jnp.zeros(self.mj_model.nu).at[self.act].set(tau))
+            d = mjx.step(mx, d)
+            ring = jnp.concatenate([self.sensor(d.qpos, d.qvel)[None], ring[:-1]])
+            return (d, ring), tau
+
+        (data, ring), taus = jax.lax.scan(substep, (data, ex.sensor_ring), jnp.arange(self.n_substeps))
+        qpos, qvel = data.qpos, data.qvel
+
+        # 3. physics safety: a NaN/Inf or exploded state ends (and resets) this env only
+        unstable = ~(jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))) | (
+            jnp.max(jnp.abs(qvel)) > self.cfg.episode.max_joint_vel)
+        qpos = jnp.where(unstable, jnp.asarray(self.init_qpos), qpos)
+        qvel = jnp.where(unstable, 0.0, qvel)
+
+        # 4. reference, re-anchored at each cycle wrap
+        steps = state.info["steps"] + 1
+        t_clip = ex.t_ref0 + steps * self.ctrl_dt
+        cycle = jnp.floor(t_clip / self.clip_duration).astype(jnp.int32)
+        new_anchor = self._anchor(qpos, t_clip)
+        anchor = jax.tree_util.tree_map(lambda n, o: jnp.where(cycle > ex.anchor.cycle, n, o),
+                                        new_anchor, ex.anchor)
+        ex = ex.replace(anchor=anchor)
+        ref = self.reference(ex, t_clip)
+
+        # 5. reward terms
+        torque = jnp.mean(taus, 0)
+        q, quat = qpos[self.qadr], qpos[3:7]
+        terms = self.reward_terms(qpos, qvel, ref, torque, ex.perturb.feedback)
+        reward = rewards.weighted_sum(terms, self.cfg.reward)
+        v_world = qvel[0:3]
+
+        # 6. termination
+        ec = self.cfg.episode
+        corners_z = qpos[2] + Q.rotate(quat, jnp.asarray(self.trunk_corners))[:, 2]
+        knees = self._knees(q)
+        knees_z = qpos[2] + Q.rotate(quat, knees)[:, 2]
+        touched = (jnp.min(corners_z) < ec.trunk_clearance) | (jnp.min(knees_z) < ec.link_clearance)
+        pos_err = jnp.linalg.norm(qpos[0:3] - ref.root_pos)
+        rot_err = Q.angle_between(quat, ref.root_quat)
+        beyond = jnp.any(q < self.lower - ec.joint_limit_margin) | jnp.any(q > self.upper + ec.joint_limit_margin)
+        causes = {"contact": touched, "root_pos": pos_err > ec.max_root_pos_error,
+                  "root_rot": rot_err > ec.max_root_rot_error, "joint_limit": beyond, "unstable": unstable}
+        failed = touched | causes["root_pos"] | causes["root_rot"] | beyond | unstable
+        truncated = (steps >= ex.episode_limit) & ~failed
+        done = failed | truncated
+        reward = jnp.where(unstable | ~jnp.isfinite(reward), 0.0, reward)
+
+        # 7. perturbation samplers, histories, observation
+        perturb = self.perturber.step(ex.perturb, k_pert, torque, qpos[2])
+        latency = ex.dr.latency
+        delayed = self._delayed(ring, latency)
+        ex = ex.replace(
+            step_count=ex.step_count + 1,
+            filt=filt,
+            prev_target=q_new,
+            action_hist=jnp.concatenate([target[None], ex.action_hist[:-1]]),
+            sensor_ring=ring,
+            sensor_hist=jnp.concatenate([delayed[None], ex.sensor_hist[:-1]]),
+            torque=torque,
+            torque_last=taus[-1],
+            handle_force=f_handle,
+            perturb=perturb,
+            ep_return=ex.ep_return + reward,
+        )
+        data = data.replace(qpos=qpos, qvel=qvel)
+        obs = self._obs(ex, qpos, t_clip)
+        obs = jnp.where(jnp.isfinite(obs), obs, 0.0)
+        heading = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])
+        metrics = {f"reward/{k}": jnp.where(unstable, 0.0, v) for k, v in terms.items()}
+        metrics.update({
+            "forward_speed": jnp.dot(v_world[:2], heading),
+            "handle_force": jnp.linalg.norm(f_handle),
+            "push_force": jnp.linalg.norm(push_f),
+            "fell": failed.astype(jnp.float32),
+            "truncated": truncated.astype(jnp.float32),
+            "unstable": unstable.astype(jnp.float32),
+            "episode_return": jnp.where(done, ex.ep_return, 0.0),
+            "episode_length": jnp.where(done, steps, 0).astype(jnp.float32),
+            "label": self.perturber.label(ex.perturb).astype(jnp.float32),
+        })
+        metrics.update({f"fail/{k}": v.astype(jnp.float32) for k, v in causes.items()})
+        nxt = State(pipeline_state=data, obs=obs, reward=reward, done=done.astype(jnp.float32),
+                    metrics=metrics,
+                    info={"rng": rng, "steps": steps, "truncation": truncated.astype(jnp.float32),
+                          "last_obs": obs, "env": ex})
+
+        # 8. auto-reset: finished envs start a new episode (the step count carries over)
+        fresh = self.reset(k_reset, ex.step_count)
+        pick = lambda r, n: jnp.where(done, r, n)
+        return _strong(nxt.replace(
+            pipeline_state=jax.tree_util.tree_map(pick, fresh.pipeline_state, data),
+            obs=pick(fresh.obs, obs),
+            info={**nxt.info, "steps": jnp.where(done, 0, steps),
+                  "env": jax.tree_util.tree_map(pick, fresh.info["env"], ex)},
+        ))
+
+    def reward_terms(self, qpos, qvel, ref: motion.RefFrame, torque, fb) -> dict[str, jax.Array]:
+        """The unscaled reward terms (rewards.py) of a robot state against a world-frame reference."""
+        q, qd, quat = qpos[self.qadr], qvel[self.dadr], qpos[3:7]
+        feet = robot.foot_positions(self.spec, q)
+        feet_ref = robot.foot_positions(self.spec, ref.joints)
+        feet_z = qpos[2] + Q.rotate(quat, feet)[:, 2]
+        feet_z_ref = ref.root_pos[2] + Q.rotate(ref.root_quat, feet_ref)[:, 2]
+        w_world = Q.rotate(quat, qvel[3:6])  # the free joint's angular velocity is in the body frame
+        rc = self.cfg.reward
+        return {
+            "pose": rewards.pose(q, ref.joints, rc.k_pose),
+            "joint_vel": rewards.joint_vel(qd, ref.joint_vel, rc.k_joint_vel),
+            "end_effector": rewards.end_effector(feet, feet_ref, feet_z, feet_z_ref, rc.k_end_effector),
+            "root_pose": rewards.root_pose(qpos[0:3], quat, ref.root_pos, ref.root_quat, rc.k_root_pose),
+            "root_vel": rewards.root_vel(qvel[0:3], w_world, ref.root_lin_vel, ref.root_ang_vel, rc.k_root_vel),
+            "force": rewards.force(torque, fb.ref_torque, rc.force_lambda),
+            "height": rewards.height(qpos[2], fb.ref_height, rc.height_lambda),
+        }
+
+    def _knees(self, q):
+        """Knee points (calf body origins) in the trunk frame, (4, 3) m."""
+        q = q.reshape(4, 3)
+        s = self.spec
+        calf = jnp.asarray(s.calf_off)
+        lower = jnp.einsum("lij,lj->li", robot._ry(q[:, 1]), calf)
+        return jnp.asarray(s.hip_pos) + jnp.einsum("lij,lj->li", robot._rx(q[:, 0]),
+                                                   jnp.asarray(s.thigh_off) + lower)
+
+
+class BatchedEnv:
+    """`num_envs` copies vmapped and jitted: reset(key) and step(state, actions).
+
+    `trace_count` moves only while `step` is traced: a retrace guard for loops that must compile
+    their step once."""
+
+    def __init__(self, env: GuideDogEnv, num_envs: int):
+        self.env = env
+        self.num_envs = num_envs
+        self.trace_count = 0
+        self.reset = jax.jit(self._reset)
+        self.step = jax.jit(self._step)
+
+    def _reset(self, key):
+        return jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
+
+    def _step(self, state, action):
+        self.trace_count += 1
+        return jax.vmap(self.env.step)(state, action)
+
+
+def make_env(cfg: EnvConfig = EnvConfig(), num_envs: int = 1, **kw) -> GuideDogEnv:
+    return GuideDogEnv(cfg, num_envs=num_envs, **kw)

@@ -1,0 +1,301 @@
+"""The MJX guide-dog environment: API, control pipeline, observation, rewards, termination,
+perturbations, domain randomisation, physics safety, C MuJoCo agreement."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from brax.envs.wrappers.training import VmapWrapper
+from mujoco import mjx
+
+from mjx_guidedog import quat as Q
+from mjx_guidedog import robot
+from mjx_guidedog.env import BASE_OBS_DIM, control, perturbations
+from mjx_guidedog.motion import frame_at
+
+
+def _replay_action(env, state):
+    """Open-loop replay: the reference joint angles of the next control step as targets."""
+    ex = state.info["env"]
+    t = ex.t_ref0 + (state.info["steps"] + 1) * env.ctrl_dt
+    return control.target_to_action(frame_at(env.clip, t).joints)
+
+
+@pytest.fixture(scope="module")
+def replay(plain_env):
+    """8 envs replaying the reference open loop for 90 control steps (2.97 s), start phases spread
+    evenly over one cycle."""
+    env, be = plain_env
+    act = jax.jit(jax.vmap(lambda s: _replay_action(env, s)))
+    phases = jnp.arange(8) * env.clip_duration / 8
+    s = jax.jit(jax.vmap(lambda k, p: env.reset(k, start_phase=p)))(jax.random.split(jax.random.PRNGKey(3), 8), phases)
+    out = []
+    for _ in range(90):
+        s = be.step(s, act(s))
+        out.append(jax.tree_util.tree_map(np.asarray, (s.done, s.metrics, s.info["truncation"])))
+    return s, out
+
+
+def test_shapes_and_pretrain_layout(plain_env, full_env):
+    env, be = plain_env
+    assert BASE_OBS_DIM == 160 and env.observation_size == 160 and env.action_size == 12
+    s = be.reset(jax.random.PRNGKey(0))
+    assert s.obs.shape == (8, 160) and s.reward.shape == (8,) and s.done.shape == (8,)
+    fenv, fbe = full_env
+    fs = fbe.reset(jax.random.PRNGKey(0))
+    assert fs.obs.shape == (8, 165)  # + classifier output + 4-way command, appended at the end
+    # the first 160 values keep the pre-training layout
+    np.testing.assert_allclose(fs.obs[:, :84], s.obs[:, :84], atol=1e-5)
+
+
+def test_observation_contents(plain_env):
+    env, be = plain_env
+    s = be.reset(jax.random.PRNGKey(1))
+    o = np.asarray(s.obs[0])
+    q = np.asarray(s.pipeline_state.qpos[0, env.qadr])
+    # history filled with copies at reset: joint angles x3, IMU x3, last actions x3
+    np.testing.assert_allclose(o[0:12], q, atol=1e-6)
+    np.testing.assert_allclose(o[12:24], q, atol=1e-6)
+    np.testing.assert_allclose(o[60:72], robot.DEFAULT_POSE, atol=1e-6)
+    # future frames: +1 step root position relative to the current reference root is small and
+    # points forward (0.9 m/s x 0.033 s); +30 steps is about 0.9 m ahead
+    f1, f30 = o[84:103], o[84 + 3 * 19:84 + 4 * 19]
+    assert 0.0 < f1[0] < 0.06 and abs(f1[1]) < 0.02
+    assert 0.7 < f30[0] < 1.1
+    assert abs(np.linalg.norm(f1[3:7]) - 1) < 1e-5 and f1[3] >= 0  # standardised quaternion
+
+
+def test_perfect_tracking_gives_each_term_one(plain_env):
+    env, be = plain_env
+    s = jax.tree_util.tree_map(lambda x: x[0], be.reset(jax.random.PRNGKey(2)))
+    ex = s.info["env"]
+    t = ex.t_ref0 + 0.1
+    ref = env.reference(ex, t)
+    qpos = np.array(s.pipeline_state.qpos)
+    qvel = np.zeros(18, np.float32)
+    qpos[0:3], qpos[3:7] = ref.root_pos, ref.root_quat
+    qpos[env.qadr] = ref.joints
+    qvel[0:3] = ref.root_lin_vel
+    qvel[3:6] = Q.rotate_inv(ref.root_quat, ref.root_ang_vel)  # free joint: body-frame omega
+    qvel[env.dadr] = ref.joint_vel
+    fb = ex.perturb.feedback.replace(ref_torque=jnp.ones(12), ref_height=jnp.asarray(qpos[2]))
+    terms = jax.jit(env.reward_terms)(jnp.asarray(qpos), jnp.asarray(qvel), ref, jnp.ones(12), fb)
+    for k, v in terms.items():
+        assert float(v) == pytest.approx(1.0, abs=1e-5), k
+
+
+def test_step_traces_once(plain_env):
+    env, be = plain_env
+    s = be.reset(jax.random.PRNGKey(4))
+    a = jnp.zeros((8, 12))
+    for _ in range(3):
+        s = be.step(s, a)
+    n = be.trace_count
+    for _ in range(3):
+        s = be.step(s, a)
+    s = be.step(be.reset(jax.random.PRNGKey(5)), a)  # reset output has the same pytree types
+    assert be.trace_count == n == 1
+
+
+def test_brax_wrappers_apply(plain_env):
+    env, _ = plain_env
+    w = VmapWrapper(env, batch_size=2)
+    s = jax.jit(w.reset)(jax.random.PRNGKey(0))
+    assert s.obs.shape == (2, 160) and "steps" in s.info and "truncation" in s.info
+
+
+def test_open_loop_replay_stays_up(replay, plain_env):
+    """The robot replaying the clip's joints through the control pipeline stays up for 2 s at the
+    median start phase, and at least half of the phases (an open-loop pace is passively unstable,
+    so not at all phases: see experiments/sim_dt_stability.md); the physics never goes unstable."""
+    env, _ = plain_env
+    _, out = replay
+    contact = np.stack([m["fail/contact"] for _, m, _ in out])  # (T, 8)
+    unstable = np.stack([m["fail/unstable"] for _, m, _ in out])
+    first = np.where(contact.any(0), contact.argmax(0), len(out))
+    assert np.median(first) * env.ctrl_dt >= 2.0, first
+    assert (first * env.ctrl_dt >= 2.0).sum() >= 4, first
+    assert unstable.sum() == 0
+
+
+def test_autoreset_and_time_limit(plain_env):
+    env, be = plain_env
+    s = be.reset(jax.random.PRNGKey(6))
+    ex = s.info["env"]
+    s = s.replace(info={**s.info, "steps": jnp.full(8, env.cfg.episode.max_steps - 1, jnp.int32)})
+    s2 = be.step(s, jnp.zeros((8, 12)))
+    assert np.all(np.asarray(s2.done) == 1) and np.all(np.asarray(s2.info["truncation"]) == 1)
+    assert np.all(np.asarray(s2.info["steps"]) == 0)  # reset inside the step
+    # the observation the episode ended in is kept for bootstrapping; obs is the new episode's
+    assert not np.allclose(s2.info["last_obs"], s2.obs)
+    assert np.all(np.asarray(s2.info["env"].step_count) == np.asarray(ex.step_count) + 1)
+
+
+def test_failure_is_not_truncation(replay):
+    _, out = replay
+    done = np.stack([d for d, _, _ in out])
+    trunc = np.stack([t for _, _, t in out])
+    fell = np.stack([m["fell"] for _, m, _ in out])
+    assert fell.sum() > 0 and trunc.sum() == 0
+    np.testing.assert_array_equal(done, np.maximum(fell, trunc))
+
+
+def test_nan_in_one_env_resets_only_that_env(plain_env):
+    env, be = plain_env
+    s = be.reset(jax.random.PRNGKey(7))
+    a = jnp.zeros((8, 12))
+    s = be.step(s, a)
+    qvel = s.pipeline_state.qvel.at[3, 7].set(jnp.nan)
+    s = s.replace(pipeline_state=s.pipeline_state.replace(qvel=qvel))
+    s2 = be.step(s, a)
+    assert float(s2.metrics["unstable"][3]) == 1 and float(s2.done[3]) == 1
+    assert np.all(np.asarray(s2.metrics["unstable"])[np.arange(8) != 3] == 0)
+    for leaf in jax.tree_util.tree_leaves(s2):
+        if jnp.issubdtype(leaf.dtype, jnp.floating):
+            assert np.all(np.isfinite(np.asarray(leaf))), "NaN leaked into the batch"
+    assert np.all(np.asarray(s2.done)[np.arange(8) != 3] == 0)
+
+
+def test_domain_randomisation_differs_per_env_and_episode(full_env):
+    env, be = full_env
+    s = be.reset(jax.random.PRNGKey(8))
+    dr = s.info["env"].dr
+    for x in (dr.trunk_mass_ratio, dr.leg_mass_ratio, dr.latency, dr.motor_strength[:, 0], dr.foot_friction[:, 0]):
+        assert len(np.unique(np.asarray(x))) == 8
+    c = env.cfg.dr
+    assert np.all((np.asarray(dr.trunk_mass_ratio) >= c.trunk_mass[0]) & (np.asarray(dr.trunk_mass_ratio) <= c.trunk_mass[1]))
+    assert np.all((np.asarray(dr.latency) >= 0) & (np.asarray(dr.latency) <= 0.04))
+    # a new episode (auto-reset) draws again
+    s = s.replace(info={**s.info, "steps": jnp.full(8, env.cfg.episode.max_steps - 1, jnp.int32)})
+    s2 = be.step(s, jnp.zeros((8, 12)))
+    assert not np.allclose(s2.info["env"].dr.trunk_mass_ratio, dr.trunk_mass_ratio)
+    # masses reach the model: the randomised trunk mass is in body_mass
+    tb = env.spec.trunk_body
+    np.testing.assert_allclose(s2.info["env"].dr.body_mass[:, tb],
+                               env.mj_model.body_mass[tb] * s2.info["env"].dr.trunk_mass_ratio, rtol=1e-5)
+
+
+def test_perturbations_in_intervals_and_bands(full_env):
+    env, be = full_env
+    s = be.reset(jax.random.PRNGKey(9))
+    hist = []
+    for _ in range(240):  # 7.9 s
+        ex = s.info["env"]  # the perturbation state a step applies is the one it starts from
+        s = be.step(s, jnp.zeros((8, 12)))
+        hist.append(jax.tree_util.tree_map(np.asarray, (s.metrics["handle_force"], s.metrics["push_force"],
+                                                         ex.perturb.push.interval.active,
+                                                         ex.perturb.gait.interval.active)))
+    hf, pf, pa, ga = (np.stack(x) for x in zip(*hist))
+    assert ga.any() and (~ga).any() and pa.any() and (~pa).any()  # both on and off phases occur
+    assert np.all(hf[~ga] == 0) and np.all(pf[~pa] == 0)
+    push_mag = pf[pa]
+    gait_mag = hf[ga]
+    c = env.cfg.perturb
+    assert push_mag.max() <= c.push_force_n[1] + 1e-4 and push_mag.min() >= c.push_force_n[0] - 1e-4
+    # magnitudes overlap: a good part of the gait force band lies inside the push band
+    inside = (gait_mag >= c.push_force_n[0]) & (gait_mag <= c.push_force_n[1])
+    assert inside.mean() > 0.3 and np.percentile(gait_mag, 95) < c.push_force_n[1]
+
+
+def test_interval_sampler_durations():
+    iv = perturbations.interval_init(jax.random.PRNGKey(0), (1.0, 1.0), 0.1)
+    assert not bool(iv.active) and int(iv.timer) == 10
+    step = jax.jit(lambda iv, k: perturbations.interval_step(iv, k, (0.5, 0.5), (1.0, 1.0), 0.1, True))
+    actives = []
+    for i in range(40):
+        iv, _ = step(iv, jax.random.PRNGKey(i))
+        actives.append(bool(iv.active))
+    # off 10 steps, on 5, off 10, on 5, ...
+    assert actives[:9] == [False] * 9 and actives[9:14] == [True] * 5 and actives[14:24] == [False] * 10
+
+
+def test_feedback_intents_and_reference_torque():
+    cfg = __import__("mjx_guidedog.env.config", fromlist=["PerturbConfig"]).PerturbConfig(
+        mode="feedback", feedback_off_s=(0.1, 0.1), feedback_on_s=(1.0, 1.0), feedback_ramp_s=0.0)
+    p = perturbations.Perturber(cfg, 0.1, None, 0.0, np.zeros(3), [1])
+    ps = p.init(jax.random.PRNGKey(0), jnp.zeros(12), jnp.asarray(0.26))
+    # before the force: the references follow the present; at onset they freeze
+    ps = p.step(ps, jax.random.PRNGKey(1), jnp.full(12, 3.0), jnp.asarray(0.25))
+    assert bool(ps.feedback.interval.active)
+    frozen = np.asarray(ps.feedback.ref_torque)
+    ps = p.step(ps, jax.random.PRNGKey(2), jnp.full(12, 9.0), jnp.asarray(0.20))
+    np.testing.assert_allclose(ps.feedback.ref_torque, frozen)
+    np.testing.assert_allclose(frozen, 3.0)
+    assert float(ps.feedback.ref_height) == pytest.approx(0.25)
+    f = np.asarray(p.handle_force(ps, jnp.asarray(np.pi / 2)))  # robot facing +y
+    direction = np.asarray(perturbations.INTENT_DIRECTIONS[int(ps.feedback.intent)])
+    expect = float(ps.feedback.magnitude) * np.array([-direction[1], direction[0], 0.0])
+    np.testing.assert_allclose(f, expect, atol=1e-5)
+    assert int(p.label(ps)) == 1 and np.asarray(p.command(ps)).sum() == 1
+
+
+def test_harness_force_gives_the_expected_trunk_torque(plain_env):
+    """A force at the handle site equals, in generalised forces, MuJoCo's own mj_applyFT at that
+    point; the torque about the trunk is (p_handle - com) x F."""
+    env, _ = plain_env
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = env.init_qpos
+    d.qpos[3:7] = [0.95, 0.05, 0.1, 0.2]
+    d.qpos[3:7] /= np.linalg.norm(d.qpos[3:7])
+    mujoco.mj_forward(m, d)
+    root, quat = jnp.asarray(d.qpos[0:3]), jnp.asarray(d.qpos[3:7])
+    handle = np.asarray(root + Q.rotate(quat, jnp.asarray(env.handle_local)))
+    com = np.asarray(root + Q.rotate(quat, jnp.asarray(env.harness_com_local)))
+    np.testing.assert_allclose(handle, d.site_xpos[env.spec.handle_site], atol=1e-5)
+    np.testing.assert_allclose(com, d.xipos[env.spec.harness_body], atol=1e-5)
+    F = np.array([20.0, -5.0, 8.0])
+    w = np.asarray(perturbations.wrench_at_point(jnp.asarray(F), jnp.asarray(handle), jnp.asarray(com)))
+    np.testing.assert_allclose(w[3:], np.cross(handle - com, F), rtol=1e-5)
+    # MuJoCo's own point-force helper vs our wrench at the COM in xfrc_applied: same accelerations
+    qfrc = np.zeros(m.nv)
+    mujoco.mj_applyFT(m, d, F, np.zeros(3), d.site_xpos[env.spec.handle_site], env.spec.harness_body, qfrc)
+    d.qfrc_applied[:] = qfrc
+    mujoco.mj_forward(m, d)
+    qacc_expected = d.qacc.copy()
+    d.qfrc_applied[:] = 0
+    d.xfrc_applied[env.spec.harness_body] = w
+    mujoco.mj_forward(m, d)
+    np.testing.assert_allclose(d.qacc, qacc_expected, rtol=1e-4, atol=1e-4)
+    # the free joint's rotational generalised force is the torque about the trunk origin
+    torque_origin = np.cross(handle - d.xpos[env.spec.trunk_body], F)
+    R = d.xmat[env.spec.trunk_body].reshape(3, 3)
+    np.testing.assert_allclose(qfrc[3:6], R.T @ torque_origin, rtol=1e-4, atol=1e-4)
+
+
+def test_mjx_matches_c_mujoco_for_the_same_torques(plain_env):
+    """One env, the same torque sequence for 1 s (recorded in C from PD to the default pose plus a
+    0.05 rad, 1 Hz sinusoid, then replayed open loop in MJX): MJX (float32) and C MuJoCo (float64)
+    agree within 2 mm in the trunk position and 0.02 rad in every joint (measured: 0.9 mm and
+    0.006 rad). Open-loop torque replay amplifies rounding differences exponentially (about x10
+    per 0.3 s here), so the tolerance is for this horizon and excitation."""
+    env, _ = plain_env
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = env.init_qpos
+    mujoco.mj_forward(m, d)
+    n = int(round(1.0 / m.opt.timestep))
+    taus, qc = [], []
+    for i in range(n):
+        q, qd = d.qpos[env.qadr], d.qvel[env.dadr]
+        tgt = robot.DEFAULT_POSE + 0.05 * np.sin(2 * np.pi * 1.0 * i * m.opt.timestep + np.arange(12))
+        tau = np.clip(robot.KP * (tgt - q) - robot.KD * qd, -35.5, 35.5)
+        d.ctrl[env.act] = tau
+        mujoco.mj_step(m, d)
+        taus.append(tau.copy())
+        qc.append(d.qpos.copy())
+    taus, qc = np.asarray(taus, np.float32), np.asarray(qc)
+    mx = env.mx
+
+    def sub(dx, tau):
+        dx = mjx.step(mx, dx.replace(ctrl=dx.ctrl.at[env.act].set(tau)))
+        return dx, dx.qpos
+
+    _, qm = jax.jit(lambda dx, t: jax.lax.scan(sub, dx, t))(env.data0, jnp.asarray(taus))
+    qm = np.asarray(qm)
+    assert np.abs(qm[:, 0:3] - qc[:, 0:3]).max() < 0.002
+    assert np.abs(qm[:, env.qadr] - qc[:, env.qadr]).max() < 0.02
+    assert qc[:, 2].min() > 0.2  # the robot stayed standing: a meaningful comparison
