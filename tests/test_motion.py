@@ -479,12 +479,12 @@ def test_pace_joint_limits_trunk_height_and_attitude(pace, model_spec):
     assert (q - spec.lower).min() > 0.1 and (spec.upper - q).min() > 0.1
     assert np.abs(np.asarray(ref.joint_vel)).max() < 16.0  # motor velocity limit (rad/s)
     z = np.asarray(ref.root_pos[:, 2])
-    assert 0.255 <= z.min() and z.max() <= 0.275
+    assert 0.27 <= z.min() and z.max() <= 0.29
     w, x, y, zq = np.asarray(ref.root_quat, dtype=np.float64).T
     roll = np.arctan2(2 * (w * x + y * zq), 1 - 2 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2 * (w * y - zq * x), -1, 1))
     assert max(np.abs(roll).max(), np.abs(pitch).max()) < math.radians(5)
-    assert np.abs(np.asarray(ref.root_pos[:, 1])).max() < 0.03  # small lateral sway
+    assert np.abs(np.asarray(ref.root_pos[:, 1])).max() < 0.05  # lateral sway (4 cm, see generate.py)
 
 
 def test_original_ft_pace_clip_speed():

@@ -49,9 +49,16 @@ class PaceParams:
     num_frames: int = 39  # frames of one cycle including the closing frame (= next cycle's first)
     frame_dt: float = 1.0 / 60.0  # s; cycle = 38 / 60 = 0.6333 s (FT clip: 0.6335 s)
     duty: float = 0.5  # stance fraction of the cycle
-    trunk_height: float = 0.265  # trunk origin above the ground (m); default stance 0.2686
+    # Trunk origin above the ground (m). Above the default stance (0.2686 m), as FT's clip is above
+    # its A1's, so the knee stays >= 8 cm above the ground when a foot lands 14 cm ahead of its hip.
+    trunk_height: float = 0.28
     swing_height: float = 0.07  # swing apex of the foot-sphere bottom above the ground (m)
-    sway: float = 0.01  # lateral trunk sway amplitude toward the stance side (m)
+    # Lateral trunk sway toward the stance side (m). A pace stands on one side's two feet at a time
+    # (feet at y = +-0.13 m); a lateral inverted pendulum (h = 0.28 m, omega = sqrt(g/h) = 5.9 /s)
+    # whose support switches sides every half cycle (T/2 = 0.317 s) has the symmetric periodic orbit
+    # y_mid = -w + w / cosh(omega T/4): 4 cm toward the stance feet at mid-stance. With this sway
+    # the open-loop replay of the clip falls less early (experiments/sim_dt_stability.md).
+    sway: float = 0.04
     foot_x_offset: float = 0.0  # stance foot ahead of the hip at mid-stance (m)
     foot_y_offset: float = 0.0  # stance foot outward of the hip + thigh offset (m)
     right_touchdown: float = 0.0  # cycle phase at which FR and RR touch down
