@@ -23,6 +23,7 @@ vs env.reset's at 8 start phases, and the C loop's real-time factor on one core 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -144,27 +145,44 @@ def c_run(binary, export_dir, tmp: Path, name: str, start_phase=0.0, steps=STEPS
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("deploy_parity.md"))
+    ap.add_argument("--checkpoint", type=Path, action="append", default=[],
+                    help="also compare a trained bundle (policy.msgpack / run dir), repeatable; "
+                         "it must use the default EnvConfig's dynamics")
     args = ap.parse_args(argv)
     binary = deploy.build()
     tmp = Path(tempfile.mkdtemp(prefix="deploy_parity."))
     results = {}
     env, mjx_rollout = make_mjx_rollout(EnvConfig())
-    for name, params in (("replay", replay_params()), ("stand", stand_params()), ("fresh", fresh_params())):
-        ckpt = tmp / f"{name}.msgpack"
-        checkpoint.save_policy(ckpt, params, identity_normalizer(), bundle_meta())
+    cases = [("replay", replay_params()), ("stand", stand_params()), ("fresh", fresh_params())]
+    cases += [(f"trained{i}", Path(c)) for i, c in enumerate(args.checkpoint)]
+    for name, params in cases:
+        if isinstance(params, Path):
+            ckpt = params
+        else:
+            ckpt = tmp / f"{name}.msgpack"
+            checkpoint.save_policy(ckpt, params, identity_normalizer(), bundle_meta())
         exp_dir = export.export(ckpt, tmp / f"{name}_export")
         pol = policy.load(ckpt)
         c_sum, c_csv, c_obs, stdout = c_run(binary, exp_dir, tmp, name)
-        m = mjx_rollout(pol, 0.0)
-        # at its done step the MJX state is already the auto-reset one: compare positions before it
-        n = min(len(c_csv), m["steps"] - int(m["fell"]))
+        if pol.env_config == EnvConfig():
+            m = mjx_rollout(pol, 0.0)
+        else:  # a trained bundle: its env, evaluated as the C loop runs it (no perturbation / DR)
+            ec = pol.env_config
+            eval_cfg = dataclasses.replace(
+                ec, perturb=dataclasses.replace(ec.perturb, mode="none"),
+                dr=dataclasses.replace(ec.dr, enabled=False),
+                episode=dataclasses.replace(ec.episode, curriculum=False, max_steps=STEPS))
+            m = make_mjx_rollout(eval_cfg)[1](pol, 0.0)
+        # at its done step (a fall or the time limit) the MJX state is already the auto-reset one:
+        # compare positions before it
+        n = min(len(c_csv), m["steps"] - 1)
         c_pos = np.stack([c_csv["x"], c_csv["y"], c_csv["z"]], 1)
         dpos = np.linalg.norm(c_pos[:n] - m["pos"][:n], axis=1)
         diverge = int(np.argmax(dpos > 0.01)) + 1 if np.any(dpos > 0.01) else None
         # obs -> action: visited observations + random ones around them
         rng = np.random.default_rng(0)
         obs = np.concatenate([c_obs, c_obs[rng.integers(0, len(c_obs), 2000 - len(c_obs))]
-                              + rng.normal(0, 0.5, (2000 - len(c_obs), 160))]).astype(np.float32)
+                              + rng.normal(0, 0.5, (2000 - len(c_obs), pol.obs_dim))]).astype(np.float32)
         np.savetxt(tmp / f"{name}_in.csv", obs, delimiter=",", fmt="%.9g")
         subprocess.run([str(binary), "--export", str(exp_dir), "--policy-test", str(tmp / f"{name}_in.csv"),
                         "--actions-out", str(tmp / f"{name}_act.csv"), "--quiet"], check=True)
@@ -197,6 +215,7 @@ def main(argv=None):
     # speed: one core, 600 steps of the standing policy (a full episode), best of 5
     rtfs = [c_run(binary, results["stand"]["exp_dir"], tmp, f"speed{i}", taskset=True)[0] for i in range(5)]
     best = max(rtfs, key=lambda s: s["real_time_factor"])
+    load = os.getloadavg()[0]
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), platform.processor())
 
     import mujoco
@@ -278,6 +297,8 @@ action, reward) is the check of the C code.
 best of 5: **{best['real_time_factor']:.1f}x real time** ({best['physics_steps_per_s']:.0f} physics steps/s,
 {best['steps'] / best['wall_s']:.0f} control steps/s including the MLP, the observation and writing both
 CSVs; {best['steps']} steps in {best['wall_s']:.3f} s). All 5: {', '.join(f"{s['real_time_factor']:.1f}x" for s in rtfs)}.
+The machine's 1-minute load average was {load:.1f} on its {os.cpu_count()} cores (other jobs running), so an
+idle core is faster; the requirement is >= 20x.
 MJX single env, same episode, jitted scan on this CPU: {results['stand']['mjx']['wall_s']:.1f} s (first
 policy {results[names[0]]['mjx']['wall_s']:.1f} s, with compilation).
 
