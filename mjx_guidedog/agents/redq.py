@@ -1,0 +1,194 @@
+"""REDQ: randomised ensembled double Q-learning (Chen et al. 2021; REFERENCE §8), pure JAX.
+
+N critics live in ONE stacked parameter tree (leading axis N) and are applied with vmap. Per
+minibatch a random subset of M distinct heads (jax.random.choice, replace=False) forms the target
+    y = r + gamma * discount * ( min_{i in M} Q_targ_i(s', a') - alpha * log pi(a'|s') ),
+with a' ~ pi(.|s') (discount = 0 after a failure, 1 after a time limit: time limits bootstrap).
+Every critic is regressed on y; G critic updates run per actor update inside one lax.scan.
+
+Two actor variants (config `variant`):
+  "redq"  REDQ proper: SAC tanh-Gaussian actor with automatic temperature; the actor maximises the
+          MEAN over all N critics of Q(s, a~pi) - alpha log pi.
+  "ft"    FT's variant: deterministic actor tanh(mean) with a fixed exploration std, a Polyak target
+          actor gives a' = mu_targ(s'), no entropy terms; the actor maximises the mean over critics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Literal
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from . import networks as nets
+from .replay import Transition
+
+
+@dataclasses.dataclass(frozen=True)
+class REDQConfig:
+    variant: Literal["redq", "ft"] = "redq"
+    num_critics: int = 10  # N
+    subset_size: int = 2  # M, heads in the target min
+    critic_hidden: tuple[int, ...] = (512, 256)
+    actor_hidden: tuple[int, ...] = (512, 256)
+    batch_size: int = 512
+    critic_lr: float = 3e-4
+    actor_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    gamma: float = 0.95
+    tau: float = 5e-3  # Polyak rate of the target networks
+    critic_updates_per_actor_update: int = 20  # G (REDQ: critic UTD 20, actor UTD 1)
+    init_alpha: float = 0.1
+    target_entropy: float | None = None  # default: -action_dim
+    ft_exploration_std: float = 0.15  # normalised action units (FT)
+    grad_clip: float = 0.0  # global-norm clip of each gradient; 0 = off
+
+    def validate(self):
+        if not 1 <= self.subset_size <= self.num_critics:
+            return "redq.subset_size must be in [1, redq.num_critics]"
+        if self.batch_size < 1 or self.critic_updates_per_actor_update < 1:
+            return "redq.batch_size and redq.critic_updates_per_actor_update must be >= 1"
+        if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:
+            return "redq.gamma must be in (0, 1) and redq.tau in (0, 1]"
+        return None
+
+
+@flax.struct.dataclass
+class REDQState:
+    actor: dict
+    actor_target: dict
+    critic: dict  # stacked: every leaf has a leading axis N
+    critic_target: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    log_alpha: jax.Array
+    alpha_opt: optax.OptState
+
+
+class REDQ:
+    """Static parts (networks, optimisers, sizes) + pure functions of REDQState."""
+
+    def __init__(self, cfg: REDQConfig, obs_dim: int, action_dim: int):
+        self.cfg = cfg
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.actor_net = nets.Actor(tuple(cfg.actor_hidden), action_dim)
+        self.critic_net = nets.Critic(tuple(cfg.critic_hidden))
+        clip = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
+        self.actor_tx = optax.chain(*clip, optax.adam(cfg.actor_lr))
+        self.critic_tx = optax.chain(*clip, optax.adam(cfg.critic_lr))
+        self.alpha_tx = optax.adam(cfg.alpha_lr)
+        self.target_entropy = -float(action_dim) if cfg.target_entropy is None else cfg.target_entropy
+
+    # ------------------------------------------------------------------------------- creation
+    def init(self, key) -> REDQState:
+        ka, kc = jax.random.split(key)
+        actor = self.actor_net.init(ka, jnp.zeros((1, self.obs_dim)))
+        critic = nets.init_ensemble(self.critic_net, kc, self.cfg.num_critics, self.obs_dim, self.action_dim)
+        log_alpha = jnp.log(jnp.asarray(self.cfg.init_alpha, jnp.float32))
+        return REDQState(actor=actor, actor_target=actor, critic=critic, critic_target=critic,
+                         actor_opt=self.actor_tx.init(actor), critic_opt=self.critic_tx.init(critic),
+                         log_alpha=log_alpha, alpha_opt=self.alpha_tx.init(log_alpha))
+
+    # ---------------------------------------------------------------------------------- acting
+    def act(self, actor_params, obs_norm):
+        """Deterministic action tanh(mean) (evaluation and deployment)."""
+        return nets.deterministic_action(self.actor_net, actor_params, obs_norm)
+
+    def explore(self, actor_params, obs_norm, key):
+        if self.cfg.variant == "ft":
+            a = self.act(actor_params, obs_norm)
+            return jnp.clip(a + self.cfg.ft_exploration_std * jax.random.normal(key, a.shape), -1.0, 1.0)
+        return nets.sample_action(self.actor_net, actor_params, obs_norm, key)[0]
+
+    # --------------------------------------------------------------------------------- critics
+    def q_all(self, critic_params, obs, action):
+        """(N, B) Q-values of every head, one vmapped computation."""
+        return nets.ensemble_apply(self.critic_net, critic_params, obs, action)
+
+    def subset(self, key) -> jax.Array:
+        """M distinct head indices."""
+        return jax.random.choice(key, self.cfg.num_critics, (self.cfg.subset_size,), replace=False)
+
+    def target(self, st: REDQState, batch: Transition, key) -> tuple[jax.Array, jax.Array]:
+        """(y (B,), subset indices (M,)). batch observations are already normalised."""
+        k_a, k_s = jax.random.split(key)
+        alpha = jnp.exp(st.log_alpha)
+        if self.cfg.variant == "ft":
+            a_next = self.act(st.actor_target, batch.next_obs)
+            ent = 0.0
+        else:
+            a_next, logp = nets.sample_action(self.actor_net, st.actor, batch.next_obs, k_a)
+            ent = -alpha * logp
+        idx = self.subset(k_s)
+        sub = jax.tree_util.tree_map(lambda x: x[idx], st.critic_target)
+        q_next = jnp.min(self.q_all(sub, batch.next_obs, a_next), axis=0)
+        y = batch.reward + self.cfg.gamma * batch.discount * (q_next + ent)
+        return jax.lax.stop_gradient(y), idx
+
+    def critic_loss(self, critic_params, batch: Transition, y):
+        q = self.q_all(critic_params, batch.obs, batch.action)  # (N, B)
+        loss = jnp.mean(jnp.square(q - y[None]))
+        return loss, q
+
+    def critic_step(self, st: REDQState, batch: Transition, key) -> tuple[REDQState, dict]:
+        y, _ = self.target(st, batch, key)
+        (loss, q), grads = jax.value_and_grad(self.critic_loss, has_aux=True)(st.critic, batch, y)
+        upd, opt = self.critic_tx.update(grads, st.critic_opt, st.critic)
+        critic = optax.apply_updates(st.critic, upd)
+        tgt = optax.incremental_update(critic, st.critic_target, self.cfg.tau)
+        metrics = {"critic_loss": loss, "q_mean": jnp.mean(q), "q_head_std": jnp.mean(jnp.std(q, 0)),
+                   "target_mean": jnp.mean(y)}
+        return st.replace(critic=critic, critic_target=tgt, critic_opt=opt), metrics
+
+    # ----------------------------------------------------------------------------------- actor
+    def actor_loss(self, actor_params, critic_params, log_alpha, obs, key):
+        if self.cfg.variant == "ft":
+            a = self.act(actor_params, obs)
+            logp = jnp.zeros(obs.shape[0])
+            alpha = 0.0
+        else:
+            a, logp = nets.sample_action(self.actor_net, actor_params, obs, key)
+            alpha = jnp.exp(log_alpha)
+        q = jnp.mean(self.q_all(critic_params, obs, a), axis=0)  # mean over ALL heads (REDQ)
+        return jnp.mean(alpha * logp - q), logp
+
+    def actor_step(self, st: REDQState, obs, key) -> tuple[REDQState, dict]:
+        (loss, logp), grads = jax.value_and_grad(self.actor_loss, has_aux=True)(
+            st.actor, st.critic, st.log_alpha, obs, key)
+        upd, opt = self.actor_tx.update(grads, st.actor_opt, st.actor)
+        actor = optax.apply_updates(st.actor, upd)
+        st = st.replace(actor=actor, actor_opt=opt)
+        metrics = {"actor_loss": loss, "entropy": -jnp.mean(logp)}
+        if self.cfg.variant == "ft":
+            st = st.replace(actor_target=optax.incremental_update(actor, st.actor_target, self.cfg.tau))
+        else:
+            lp = jax.lax.stop_gradient(logp)
+            a_loss, a_grad = jax.value_and_grad(lambda la: -jnp.mean(la * (lp + self.target_entropy)))(st.log_alpha)
+            a_upd, a_opt = self.alpha_tx.update(a_grad, st.alpha_opt, st.log_alpha)
+            st = st.replace(log_alpha=optax.apply_updates(st.log_alpha, a_upd), alpha_opt=a_opt)
+            metrics["alpha_loss"] = a_loss
+        metrics["alpha"] = jnp.exp(st.log_alpha)
+        return st, metrics
+
+    # ------------------------------------------------------------------------------- the scan
+    def update(self, st: REDQState, sample: Callable[[jax.Array], Transition], key,
+               num_actor_updates: int) -> tuple[REDQState, dict]:
+        """num_actor_updates x (G critic updates, then one actor update), all inside lax.scan.
+        `sample(key)` returns a minibatch with normalised observations."""
+        G = self.cfg.critic_updates_per_actor_update
+
+        def critic_body(st, k):
+            k_b, k_t = jax.random.split(k)
+            return self.critic_step(st, sample(k_b), k_t)
+
+        def outer(st, k):
+            kc, kb, ka = jax.random.split(k, 3)
+            st, cm = jax.lax.scan(critic_body, st, jax.random.split(kc, G))
+            st, am = self.actor_step(st, sample(kb).obs, ka)
+            return st, {**jax.tree_util.tree_map(jnp.mean, cm), **am}
+
+        st, m = jax.lax.scan(outer, st, jax.random.split(key, num_actor_updates))
+        return st, jax.tree_util.tree_map(jnp.mean, m)

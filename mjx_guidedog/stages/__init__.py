@@ -1,0 +1,52 @@
+"""Training stages (pretrain | classifier | finetune | residual), each a module with
+
+    PRESETS: dict[str, Config]               named configs ("cpu", "gpu", "smoke", ...)
+    Config:  frozen dataclass                 the whole stage config (env config nested)
+    def default_preset() -> str               sized to the machine (e.g. "gpu" when JAX sees one)
+    def apply_cli(cfg, args) -> Config        --perturb/--steps/--seed into the config
+    def run(cfg, run_dir: Path) -> int        trains (resuming from run_dir if it holds a checkpoint)
+
+`mjx_guidedog.train` is the thin CLI over them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .. import config as config_lib
+from ..errors import GuidedogInputError
+
+
+def backend_is_accelerator() -> bool:
+    import jax
+
+    return jax.default_backend() in ("gpu", "tpu", "cuda", "rocm")
+
+
+def prepare_run_dir(run_dir: Path, cfg, allow_config_change: bool) -> bool:
+    """Create run_dir with config.json, or check an existing one. Returns True when resuming.
+
+    A workdir whose saved config differs from this run's is refused (one line listing what
+    differs) unless `allow_config_change`; then the new config replaces the old one and training
+    resumes from the old checkpoints (useful to extend `steps`)."""
+    run_dir = Path(run_dir)
+    cfg_path = run_dir / "config.json"
+    if cfg_path.is_file():
+        try:
+            old = json.loads(cfg_path.read_text())
+        except json.JSONDecodeError:
+            raise GuidedogInputError(cfg_path, "corrupt config.json in the workdir") from None
+        changes = config_lib.diff(old, config_lib.to_dict(cfg))
+        if changes and not allow_config_change:
+            shown = "; ".join(changes[:4]) + (f"; ... ({len(changes)} in all)" if len(changes) > 4 else "")
+            raise GuidedogInputError(run_dir, f"workdir holds a run with a different config ({shown}); "
+                                     "use another --workdir, or --allow-config-change to continue it")
+        if changes:
+            config_lib.save_json(cfg, cfg_path)
+        return True
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise GuidedogInputError(run_dir, "workdir exists, is not empty and holds no config.json")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config_lib.save_json(cfg, cfg_path)
+    return False

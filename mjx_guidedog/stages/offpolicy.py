@@ -1,0 +1,340 @@
+"""The vectorised off-policy training loop shared by the REDQ stages (pretrain, finetune).
+
+One jitted, buffer-donating function per iteration:
+    scan over `steps_per_iter` env steps of `num_envs` envs (policy exploration, env.step with
+    auto-reset, transitions with the true next observation and the failure/time-limit discount)
+    -> normaliser update (until frozen) -> ring-buffer insert -> REDQ update scan
+       (critic_updates_per_iter critic updates, one actor update per G).
+Before `initial_random_steps` env steps the actions are uniform random and no update runs (a
+second jitted function). Python runs only at iteration boundaries: logging, evaluation,
+checkpoints, the progress bar and signal handling.
+
+Sample reuse = critic updates x batch / new transitions per iteration (logged as `sample_reuse`).
+
+Resume: the whole TrainState (agent, normaliser, env states, replay buffer, PRNG key, counters) is
+checkpointed every `checkpoint_every` iterations with orbax; the same command on the same run
+directory restores the latest complete checkpoint (a SIGKILL loses at most one interval), and
+Ctrl-C / SIGTERM save a checkpoint and exit cleanly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import time
+from pathlib import Path
+from typing import Callable
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import checkpoint as ckpt
+from .. import config as config_lib
+from ..agents import normalizer as nz
+from ..agents import replay
+from ..agents.redq import REDQ, REDQConfig, REDQState
+from ..env import BatchedEnv, EnvConfig, GuideDogEnv
+from ..evaluation import eval_env_config, make_evaluator, summarize
+from ..metrics import MetricsLogger, plot_curves
+from ..progress import Progress
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    total_env_steps: int = 2_000_000
+    num_envs: int = 32
+    steps_per_iter: int = 16  # env steps per env per iteration
+    critic_updates_per_iter: int = 20  # a multiple of redq.critic_updates_per_actor_update
+    initial_random_steps: int = 20_000  # env steps of uniform random actions before learning (FT)
+    replay_capacity: int = 1_000_000  # transitions (rounded up to a multiple of the insert size)
+    normalizer_freeze: int = 30_000  # observations after which the normaliser is frozen (FT)
+    log_every: int = 10  # iterations
+    eval_every: int = 100  # iterations; 0 = only at the end
+    eval_episodes: int = 16
+    eval_steps: int = 600
+    checkpoint_every: int = 100  # iterations
+    checkpoint_buffer: bool = True  # include the replay buffer in checkpoints (exact resume)
+    max_wall_s: float = 0.0  # stop (then evaluate and save as usual) after this wall time; 0 = off
+
+    def validate(self):
+        if min(self.total_env_steps, self.num_envs, self.steps_per_iter, self.log_every,
+               self.eval_episodes, self.eval_steps, self.checkpoint_every) < 1:
+            return "train.* sizes must be >= 1"
+        if self.critic_updates_per_iter < 0 or self.initial_random_steps < 0:
+            return "train.critic_updates_per_iter and train.initial_random_steps must be >= 0"
+        return None
+
+    @property
+    def insert_size(self) -> int:
+        return self.num_envs * self.steps_per_iter
+
+    @property
+    def capacity(self) -> int:
+        n = self.insert_size
+        return max(n, -(-self.replay_capacity // n) * n)
+
+
+@flax.struct.dataclass
+class TrainState:
+    agent: REDQState
+    norm: nz.NormState
+    env: object  # batched brax State
+    buffer: replay.Buffer
+    key: jax.Array
+    env_steps: jax.Array  # () int32 total env steps
+    updates: jax.Array  # () int32 total critic updates
+
+
+class OffPolicyTrainer:
+    """Builds the jitted iteration functions for one (env config, REDQ config, loop config)."""
+
+    def __init__(self, env_cfg: EnvConfig, redq_cfg: REDQConfig, loop: LoopConfig):
+        G = redq_cfg.critic_updates_per_actor_update
+        if loop.critic_updates_per_iter % G:
+            raise ValueError(f"train.critic_updates_per_iter ({loop.critic_updates_per_iter}) must be a "
+                             f"multiple of redq.critic_updates_per_actor_update ({G})")
+        self.env_cfg, self.redq_cfg, self.loop = env_cfg, redq_cfg, loop
+        self.env = GuideDogEnv(env_cfg, num_envs=loop.num_envs)
+        self.batched = BatchedEnv(self.env, loop.num_envs)
+        self.obs_dim, self.act_dim = self.env.observation_size, self.env.action_size
+        self.agent = REDQ(redq_cfg, self.obs_dim, self.act_dim)
+        self.num_actor_updates = loop.critic_updates_per_iter // G
+        self.sample_reuse = loop.critic_updates_per_iter * redq_cfg.batch_size / loop.insert_size
+        self.collect_random = jax.jit(lambda ts: self._iterate(ts, random=True, learn=False), donate_argnums=0)
+        self.iterate = jax.jit(lambda ts: self._iterate(ts, random=False, learn=True), donate_argnums=0)
+        self._evaluator = None
+
+    # ------------------------------------------------------------------------------ state
+    def init(self, key, agent_state: REDQState | None = None, norm: nz.NormState | None = None) -> TrainState:
+        k_agent, k_env, k_run = jax.random.split(key, 3)
+        l = self.loop
+        ts = TrainState(
+            agent=agent_state if agent_state is not None else self.agent.init(k_agent),
+            norm=norm if norm is not None else nz.init(self.obs_dim),
+            env=self.batched.reset(k_env),
+            buffer=replay.init(l.capacity, l.insert_size, self.obs_dim, self.act_dim),
+            key=k_run,
+            env_steps=jnp.zeros((), jnp.int32),
+            updates=jnp.zeros((), jnp.int32),
+        )
+        # every leaf its own buffer: the iteration donates them, and a buffer shared by two leaves
+        # (targets initialised to the online networks, obs == last_obs at reset) cannot be donated twice
+        return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), ts)
+
+    # -------------------------------------------------------------------------- iteration
+    def _iterate(self, ts: TrainState, random: bool, learn: bool):
+        env, agent, l = self.env, self.agent, self.loop
+        key, k_collect, k_update = jax.random.split(ts.key, 3)
+
+        def env_step(carry, k):
+            state = carry
+            if random:
+                a = jax.random.uniform(k, (l.num_envs, self.act_dim), minval=-1.0, maxval=1.0)
+            else:
+                a = agent.explore(ts.agent.actor, nz.normalize(ts.norm, state.obs), k)
+            nxt = jax.vmap(env.step)(state, a)
+            failure = nxt.done * (1.0 - nxt.info["truncation"])
+            tr = replay.Transition(obs=state.obs, action=a, reward=nxt.reward,
+                                   next_obs=nxt.info["last_obs"], discount=1.0 - failure)
+            m = {"reward": nxt.reward, "done": nxt.done, "fell": nxt.metrics["fell"],
+                 "ep_return_sum": nxt.metrics["episode_return"], "ep_length_sum": nxt.metrics["episode_length"],
+                 "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"]}
+            return nxt, (tr, m)
+
+        env_state, (trs, ms) = jax.lax.scan(env_step, ts.env, jax.random.split(k_collect, l.steps_per_iter))
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), trs)
+        norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze))
+        buffer = replay.insert(ts.buffer, flat)
+        metrics = {
+            "reward": jnp.mean(ms["reward"]), "episodes": jnp.sum(ms["done"]), "falls": jnp.sum(ms["fell"]),
+            "ep_return_sum": jnp.sum(ms["ep_return_sum"]), "ep_length_sum": jnp.sum(ms["ep_length_sum"]),
+            "forward_speed": jnp.mean(ms["forward_speed"]), "unstable": jnp.sum(ms["unstable"]),
+        }
+        agent_state, updates = ts.agent, ts.updates
+        if learn and self.num_actor_updates > 0:
+            def sample(k):
+                b = replay.sample(buffer, k, self.redq_cfg.batch_size)
+                return b._replace(obs=nz.normalize(norm, b.obs), next_obs=nz.normalize(norm, b.next_obs))
+
+            agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates)
+            metrics.update(um)
+            updates = updates + self.loop.critic_updates_per_iter
+        ts = TrainState(agent=agent_state, norm=norm, env=env_state, buffer=buffer, key=key,
+                        env_steps=ts.env_steps + l.insert_size, updates=updates)
+        return ts, metrics
+
+    # ------------------------------------------------------------------------- evaluation
+    def evaluator(self, perturb_mode: str | None = None):
+        if self._evaluator is None:
+            l = self.loop
+            env = GuideDogEnv(eval_env_config(self.env_cfg, l.eval_steps, perturb_mode), num_envs=l.eval_episodes)
+            agent = self.agent
+
+            def policy(params, obs, key):
+                actor, norm = params
+                return agent.act(actor, nz.normalize(norm, obs))
+
+            self._eval_env = env
+            self._evaluator = make_evaluator(env, l.eval_episodes, l.eval_steps, policy)
+        return self._evaluator
+
+    def evaluate(self, ts: TrainState, key) -> dict:
+        per = jax.device_get(self.evaluator()((ts.agent.actor, ts.norm), key))
+        return summarize(per, clip_speed=self._clip_speed(), max_step_reward=self.env_cfg.reward.max_step_reward,
+                         steps=self.loop.eval_steps)
+
+    def evaluate_random(self, key) -> dict:
+        """The same evaluation with uniform random actions: the baseline a run must beat."""
+        l = self.loop
+        self.evaluator()
+        rnd = make_evaluator(self._eval_env, l.eval_episodes, l.eval_steps,
+                             lambda _, obs, k: jax.random.uniform(k, (obs.shape[0], self.act_dim), minval=-1.0, maxval=1.0))
+        per = jax.device_get(rnd(None, key))
+        return summarize(per, clip_speed=self._clip_speed(), max_step_reward=self.env_cfg.reward.max_step_reward,
+                         steps=l.eval_steps)
+
+    def _clip_speed(self) -> float:
+        from ..motion import forward_speed
+
+        return float(forward_speed(self.env.clip))
+
+
+# ------------------------------------------------------------------------ run with checkpoints
+def _leaves(ts: TrainState, with_buffer: bool):
+    if not with_buffer:
+        ts = ts.replace(buffer=None)
+    # orbax cannot store zero-size arrays (MJX keeps some, e.g. empty constraint blocks): they are
+    # taken from the template on restore
+    return {str(i): x for i, x in enumerate(jax.tree_util.tree_leaves(ts)) if np.size(x) > 0}
+
+
+def save_checkpoint(mgr, trainer: OffPolicyTrainer, ts: TrainState, iteration: int, wall: float):
+    with_buf = trainer.loop.checkpoint_buffer
+    state = {"leaves": _leaves(ts, with_buf), "actor": ts.agent.actor,
+             "normalizer": {"mean": ts.norm.mean, "var": ts.norm.var, "count": ts.norm.count}}
+    meta = {"iteration": iteration, "env_steps": int(ts.env_steps), "updates": int(ts.updates),
+            "wall_time_s": wall, "with_buffer": with_buf}
+    ckpt.save(mgr, iteration, state, meta)
+
+
+def restore_checkpoint(mgr, template: TrainState) -> tuple[TrainState, dict]:
+    state, meta = ckpt.restore(mgr)
+    with_buf = meta.get("with_buffer", True)
+    tmpl = template if with_buf else template.replace(buffer=None)
+    leaves, treedef = jax.tree_util.tree_flatten(tmpl)
+    saved = state["leaves"]
+    needed = [i for i, l in enumerate(leaves) if np.size(l) > 0]
+    if sorted(int(k) for k in saved) != needed:
+        raise ValueError(f"checkpoint has {len(saved)} arrays, this config needs {len(needed)}")
+    restored = [jnp.asarray(saved[str(i)], dtype=l.dtype).reshape(l.shape) if np.size(l) > 0 else l
+                for i, l in enumerate(leaves)]
+    ts = jax.tree_util.tree_unflatten(treedef, restored)
+    if not with_buf:
+        ts = ts.replace(buffer=template.buffer)  # empty buffer: refilled by the running policy
+    return ts, meta
+
+
+CURVE_KEYS = ("eval_return", "eval_length", "train_episode_return", "train_episode_length", "reward",
+              "critic_loss", "q_mean", "alpha")
+
+
+def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
+          init_state: Callable[[jax.Array], TrainState] | None = None, desc: str = "train") -> int:
+    """Run (or resume) training in run_dir. Returns 0, or 130 after an interrupt (saved)."""
+    run_dir = Path(run_dir)
+    l = trainer.loop
+    key = jax.random.PRNGKey(seed)
+    k_init, k_eval = jax.random.split(key)
+    ts = init_state(k_init) if init_state else trainer.init(k_init)
+    mgr = ckpt.manager(run_dir)
+    iteration, wall0 = 0, 0.0
+    if mgr.latest_step() is not None:
+        ts, meta = restore_checkpoint(mgr, ts)
+        iteration, wall0 = meta["iteration"], meta.get("wall_time_s", 0.0)
+        print(f"resuming {run_dir} from iteration {iteration} ({meta['env_steps']} env steps)", flush=True)
+    log = MetricsLogger(run_dir, resume_step=iteration if iteration else None)
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+        print(f"\nsignal {signum}: saving a checkpoint and stopping after this iteration", flush=True)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    bar = Progress(l.total_env_steps, unit="env steps", desc=desc, initial=int(ts.env_steps))
+    t_start = time.time() - wall0
+    acc: dict[str, float] = {}
+    n_acc = 0
+    last_eval = None
+    try:
+        if iteration == 0 and int(ts.env_steps) == 0:
+            rnd = trainer.evaluate_random(jax.random.fold_in(k_eval, 10**6))
+            (run_dir / "random_policy_eval.json").write_text(json.dumps(rnd, indent=2))
+        while (int(ts.env_steps) < l.total_env_steps and not stop["flag"]
+               and not (l.max_wall_s and time.time() - t_start >= l.max_wall_s)):
+            learning = int(ts.env_steps) >= l.initial_random_steps
+            ts, m = (trainer.iterate if learning else trainer.collect_random)(ts)
+            iteration += 1
+            m = jax.device_get(m)
+            for k, v in m.items():
+                acc[k] = acc.get(k, 0.0) + float(v)
+            n_acc += 1
+            eps = acc.get("episodes", 0.0)
+            if iteration % l.log_every == 0:
+                row = {k: v / n_acc for k, v in acc.items() if k not in ("episodes", "falls", "ep_return_sum",
+                                                                          "ep_length_sum", "unstable")}
+                row.update(env_steps=int(ts.env_steps), updates=int(ts.updates), iteration=iteration,
+                           wall_time_s=time.time() - t_start, sample_reuse=trainer.sample_reuse if learning else 0.0,
+                           episodes=eps, fall_rate=acc["falls"] / max(eps, 1), unstable=acc["unstable"],
+                           env_steps_per_s=bar.rate())
+                if eps > 0:
+                    row["train_episode_return"] = acc["ep_return_sum"] / eps
+                    row["train_episode_length"] = acc["ep_length_sum"] / eps
+                do_eval = l.eval_every and iteration % l.eval_every == 0
+                if do_eval:
+                    last_eval = trainer.evaluate(ts, jax.random.fold_in(k_eval, iteration))
+                    row.update(_eval_row(last_eval))
+                log.write(iteration, row)
+                bar.update(0, ret=row.get("train_episode_return", float("nan")),
+                           eval=last_eval["episode_return"]["mean"] if last_eval else float("nan"))
+                acc, n_acc = {}, 0
+            bar.update(l.insert_size)
+            if iteration % l.checkpoint_every == 0:
+                save_checkpoint(mgr, trainer, ts, iteration, time.time() - t_start)
+        interrupted = stop["flag"]
+        save_checkpoint(mgr, trainer, ts, iteration, time.time() - t_start)
+        bar.close()
+        if not interrupted:
+            final = trainer.evaluate(ts, jax.random.fold_in(k_eval, 10**7))
+            log.write(iteration, {"env_steps": int(ts.env_steps), "updates": int(ts.updates),
+                                  "wall_time_s": time.time() - t_start, **_eval_row(final)})
+            (run_dir / "final_eval.json").write_text(json.dumps(
+                {**final, "env_steps": int(ts.env_steps), "updates": int(ts.updates),
+                 "wall_time_s": time.time() - t_start, "device": jax.devices()[0].device_kind}, indent=2))
+            meta = {**stage_meta, "env_steps": int(ts.env_steps), "updates": int(ts.updates)}
+            ckpt.save_policy(run_dir / "policy.msgpack", ts.agent.actor,
+                             {"mean": ts.norm.mean, "var": ts.norm.var, "count": ts.norm.count}, meta)
+        log.close()
+        plot_curves(run_dir / "metrics.jsonl", run_dir / "learning_curve.png", CURVE_KEYS,
+                    title=f"{desc}: {run_dir.name}")
+        print(f"{'interrupted; saved' if interrupted else 'done'}: {run_dir} ({int(ts.env_steps)} env steps, "
+              f"{int(ts.updates)} critic updates, {time.time() - t_start:.0f} s)", flush=True)
+        return 130 if interrupted else 0
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _eval_row(ev: dict) -> dict:
+    row = {"eval_return": ev["episode_return"]["mean"], "eval_length": ev["episode_length"]["mean"],
+           "eval_fall_rate": ev["fell"]["mean"], "eval_forward_speed": ev["forward_speed"]["mean"],
+           "eval_walking_rate": ev.get("walking_rate", float("nan"))}
+    return row
+
+
+def policy_meta(stage: str, env_cfg: EnvConfig, redq_cfg: REDQConfig, obs_dim: int, act_dim: int) -> dict:
+    """The meta every exported policy carries (read by export/deploy)."""
+    return {"stage": stage, "obs_dim": obs_dim, "action_dim": act_dim,
+            "actor_hidden": list(redq_cfg.actor_hidden), "env": config_lib.to_dict(env_cfg)}

@@ -1,0 +1,95 @@
+"""Pre-training (PAPER III): imitate the pace clip with REDQ under a chosen perturbation variant.
+
+    python -m mjx_guidedog.train --stage pretrain [--perturb none|gait|random|both] [--preset cpu|gpu|smoke]
+
+Presets (the default is sized to the machine: "gpu" when JAX sees an accelerator, else "cpu"):
+  cpu    about 10 minutes on 2 CPU cores: 32 envs, smaller networks (256, 256), 10 critics; enough
+         to rise clearly above a random policy, not to walk.
+  gpu    one GPU: 2048 envs, FT's network sizes (512, 256), 10 critics, batch 4096; the full run.
+  smoke  seconds, for CI: tiny networks and budget.
+Domain randomisation (REFERENCE §7) is on in every preset except smoke, and the episode-length
+curriculum (50 -> 600 steps, cubic) runs over the first half of the budget.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from ..agents.redq import REDQConfig
+from ..env import EnvConfig, EpisodeConfig, PerturbConfig, RandomizationConfig
+from . import backend_is_accelerator
+from .offpolicy import LoopConfig, OffPolicyTrainer, policy_meta, train
+
+
+@dataclasses.dataclass(frozen=True)
+class PretrainConfig:
+    seed: int = 0
+    env: EnvConfig = EnvConfig()
+    redq: REDQConfig = REDQConfig()
+    train: LoopConfig = LoopConfig()
+
+    def validate(self):
+        G = self.redq.critic_updates_per_actor_update
+        if self.train.critic_updates_per_iter % G:
+            return (f"train.critic_updates_per_iter ({self.train.critic_updates_per_iter}) must be a multiple of "
+                    f"redq.critic_updates_per_actor_update ({G})")
+        if self.env.perturb.mode == "feedback":
+            return "env.perturb.mode=feedback is for the fine-tuning stages"
+        return None
+
+
+def _env(curriculum_env_steps: int, dr: bool = True) -> EnvConfig:
+    return EnvConfig(episode=EpisodeConfig(curriculum=True, curriculum_env_steps=curriculum_env_steps),
+                     dr=RandomizationConfig(enabled=dr))
+
+
+PRESETS = {
+    "cpu": PretrainConfig(
+        env=_env(150_000),
+        redq=REDQConfig(critic_hidden=(256, 256), actor_hidden=(256, 256), batch_size=256,
+                        critic_updates_per_actor_update=4),
+        train=LoopConfig(total_env_steps=300_000, num_envs=32, steps_per_iter=16, critic_updates_per_iter=8,
+                         initial_random_steps=10_000, replay_capacity=300_000, log_every=5, eval_every=100,
+                         eval_episodes=16, eval_steps=600, checkpoint_every=50),
+    ),
+    "gpu": PretrainConfig(
+        env=_env(20_000_000),
+        redq=REDQConfig(batch_size=4096, critic_updates_per_actor_update=4),
+        train=LoopConfig(total_env_steps=60_000_000, num_envs=2048, steps_per_iter=8, critic_updates_per_iter=16,
+                         initial_random_steps=100_000, replay_capacity=2_000_000, log_every=10, eval_every=200,
+                         eval_episodes=100, eval_steps=600, checkpoint_every=200),
+    ),
+    "smoke": PretrainConfig(
+        env=_env(2_000, dr=False),
+        redq=REDQConfig(num_critics=3, critic_hidden=(32, 32), actor_hidden=(32, 32), batch_size=32,
+                        critic_updates_per_actor_update=2),
+        train=LoopConfig(total_env_steps=384, num_envs=4, steps_per_iter=8, critic_updates_per_iter=2,
+                         initial_random_steps=64, replay_capacity=512, log_every=2, eval_every=0,
+                         eval_episodes=2, eval_steps=20, checkpoint_every=4),
+    ),
+}
+
+
+def default_preset() -> str:
+    return "gpu" if backend_is_accelerator() else "cpu"
+
+
+def apply_cli(cfg: PretrainConfig, args) -> PretrainConfig:
+    if args.perturb is not None:
+        cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, perturb=PerturbConfig(mode=args.perturb)))
+    if args.steps is not None:
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, total_env_steps=args.steps))
+    if args.seed is not None:
+        cfg = dataclasses.replace(cfg, seed=args.seed)
+    return cfg
+
+
+def default_run_name(cfg: PretrainConfig) -> str:
+    return f"pretrain-{cfg.env.perturb.mode}-s{cfg.seed}"
+
+
+def run(cfg: PretrainConfig, run_dir: Path) -> int:
+    trainer = OffPolicyTrainer(cfg.env, cfg.redq, cfg.train)
+    meta = policy_meta("pretrain", cfg.env, cfg.redq, trainer.obs_dim, trainer.act_dim)
+    return train(trainer, run_dir, cfg.seed, meta, desc=f"pretrain[{cfg.env.perturb.mode}]")

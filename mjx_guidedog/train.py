@@ -1,0 +1,80 @@
+"""Command line: `python -m mjx_guidedog.train --stage pretrain` (no other flag needed).
+
+    --stage {pretrain,classifier,finetune,residual}
+    --preset NAME        a named config of the stage (default: sized to this machine: "gpu" when
+                         JAX sees an accelerator, else "cpu", a ~10-minute run on 2 cores)
+    --perturb {none,gait,random,both}   external perturbations during training
+    --steps N            total environment steps
+    --seed N
+    --workdir DIR        the run directory (default runs/<stage>-<perturb>-s<seed>); the same command
+                         with the same workdir resumes from its last complete checkpoint
+    --set key=value      dotted config overrides, repeatable (e.g. --set redq.batch_size=1024)
+    --allow-config-change  continue a workdir whose saved config differs
+    --print-config       print the resolved config and exit
+
+Bad input (an unknown key, a malformed value, a foreign workdir) prints one line and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+
+from . import config as config_lib
+from .errors import GuidedogInputError, cli_main
+from .stages import prepare_run_dir
+
+STAGES = ("pretrain", "classifier", "finetune", "residual")
+
+
+def _stage_module(name: str):
+    return importlib.import_module(f"mjx_guidedog.stages.{name}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m mjx_guidedog.train", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--stage", choices=STAGES, default="pretrain")
+    p.add_argument("--preset", default=None)
+    p.add_argument("--perturb", choices=("none", "gait", "random", "both"), default=None)
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--workdir", type=Path, default=None)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--init", type=Path, default=None,
+                   help="pre-trained run (finetune/residual) or policy to use (classifier)")
+    p.add_argument("--allow-config-change", action="store_true")
+    p.add_argument("--print-config", action="store_true")
+    return p
+
+
+def resolve_config(args):
+    mod = _stage_module(args.stage)
+    preset = args.preset or mod.default_preset()
+    if preset not in mod.PRESETS:
+        raise GuidedogInputError("--preset", f"{preset!r} is not a preset of stage {args.stage} "
+                                 f"(choose from {sorted(mod.PRESETS)})")
+    cfg = mod.apply_cli(mod.PRESETS[preset], args)
+    cfg = config_lib.override(cfg, args.overrides)
+    return mod, cfg
+
+
+@cli_main
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.steps is not None and args.steps <= 0:
+        raise GuidedogInputError("--steps", f"must be a positive number of env steps, got {args.steps}")
+    mod, cfg = resolve_config(args)
+    if args.print_config:
+        print(json.dumps(config_lib.to_dict(cfg), indent=2, sort_keys=True))
+        return 0
+    run_dir = args.workdir or Path("runs") / mod.default_run_name(cfg)
+    prepare_run_dir(run_dir, cfg, args.allow_config_change)
+    return mod.run(cfg, run_dir)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
