@@ -62,9 +62,23 @@ def resolve_config(args):
     return mod, cfg
 
 
+def _enable_compile_cache() -> None:
+    """Persistent XLA compilation cache (~/.cache/mjx_guidedog/jax unless JAX_COMPILATION_CACHE_DIR
+    is set): a resumed or repeated run skips most of its compile time."""
+    import os
+
+    import jax
+
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        path = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "mjx_guidedog" / "jax"
+        jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 @cli_main
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    _enable_compile_cache()
     if args.steps is not None and args.steps <= 0:
         raise GuidedogInputError("--steps", f"must be a positive number of env steps, got {args.steps}")
     mod, cfg = resolve_config(args)

@@ -1,0 +1,110 @@
+"""The train CLI end to end (subprocesses, tiny budget): outputs, resume after SIGKILL, refusals."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+# Subprocesses share one persistent compilation cache: the resumed process reuses the compiled
+# iteration of the first instead of compiling again (JAX compilation dominates on 2 CPU cores).
+CACHE = Path(tempfile.gettempdir()) / "mjx_guidedog_test_jax_cache"
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(CACHE),
+       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "PYTHONUNBUFFERED": "1"}
+CMD = [sys.executable, "-m", "mjx_guidedog.train", "--stage", "pretrain", "--preset", "smoke"]
+
+
+def _run(args, timeout=900):
+    return subprocess.run(CMD + args, env=ENV, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    wd = tmp_path_factory.mktemp("smoke") / "run"
+    r = _run(["--workdir", str(wd), "--perturb", "random"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    return wd, r
+
+
+def test_smoke_run_writes_everything(smoke_run):
+    wd, r = smoke_run
+    cfg = json.loads((wd / "config.json").read_text())
+    assert cfg["env"]["perturb"]["mode"] == "random" and cfg["train"]["total_env_steps"] == 384
+    rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert rows and rows[-1]["env_steps"] == 384 and "eval_return" in rows[-1]
+    assert any("critic_loss" in r for r in rows) and any("sample_reuse" in r for r in rows)
+    steps = sorted(int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps and steps[-1] == 12  # 384 / (4 envs x 8 steps)
+    assert (wd / "policy.msgpack").stat().st_size > 0 and (wd / "learning_curve.png").stat().st_size > 0
+    assert any((wd / "tb").iterdir())
+    final = json.loads((wd / "final_eval.json").read_text())
+    assert final["episodes"] == 2
+    assert "env steps/s" in r.stderr  # the progress bar
+
+
+def test_policy_bundle_loads(smoke_run):
+    from mjx_guidedog import checkpoint
+
+    wd, _ = smoke_run
+    actor, norm, meta = checkpoint.load_policy(wd / "policy.msgpack")
+    assert meta["obs_dim"] == 160 and meta["actor_hidden"] == [32, 32]
+    a2, n2, m2 = checkpoint.load_policy(wd)  # the run dir: its latest orbax checkpoint
+    assert set(n2) == {"mean", "var", "count"}
+
+
+def test_resume_after_sigkill(tmp_path, smoke_run):
+    wd = tmp_path / "run"
+    args = ["--workdir", str(wd), "--steps", "768", "--set", "train.checkpoint_every=2"]
+    p = subprocess.Popen(CMD + args, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 600
+    ck = wd / "checkpoints"
+    while time.time() < deadline:
+        done = [d for d in ck.iterdir() if d.name.isdigit()] if ck.is_dir() else []
+        if len(done) >= 2 or p.poll() is not None:
+            break
+        time.sleep(0.5)
+    assert p.poll() is None, "run ended before it could be killed"
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    killed_at = max(int(d.name) for d in ck.iterdir() if d.name.isdigit())
+    r = _run(args)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"resuming {wd} from iteration" in r.stdout
+    resumed_from = int(r.stdout.split("from iteration ")[1].split()[0])
+    assert resumed_from >= killed_at - 2  # at most one checkpoint interval lost
+    rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
+    steps = [row["step"] for row in rows if "reward" in row]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))  # no repeated/interleaved rows
+    assert rows[-1]["env_steps"] == 768
+
+
+def test_workdir_with_another_config_is_refused(smoke_run):
+    wd, _ = smoke_run
+    before = (wd / "config.json").read_text()
+    r = _run(["--workdir", str(wd), "--perturb", "random", "--set", "redq.batch_size=64"])
+    assert r.returncode == 2
+    assert "different config" in r.stderr and "redq.batch_size" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert (wd / "config.json").read_text() == before  # nothing overwritten
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--set", "redq.nonsense=1"], "unknown config key"),
+    (["--set", "redq.batch_size=abc"], "not an integer"),
+    (["--set", "train.num_envs"], "key=value"),
+    (["--preset", "huge"], "not a preset"),
+    (["--steps", "-5"], "--steps"),
+    (["--set", "redq.subset_size=20"], "subset_size"),
+])
+def test_bad_flags_give_one_line_and_exit_2(tmp_path, args, needle):
+    r = _run(["--workdir", str(tmp_path / "x"), "--print-config"] + args, timeout=120)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
