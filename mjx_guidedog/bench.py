@@ -53,7 +53,7 @@ def _ints(flag: str, text: str) -> list[int]:
 
 # ----------------------------------------------------------------------------------------- env
 def bench_env(sizes: list[int], steps: int, repeats: int = 3) -> tuple[list[dict], float]:
-    from mujoco import mjx
+    from ._mjx import mjx
 
     from .env import BatchedEnv, EnvConfig, GuideDogEnv, PerturbConfig, RandomizationConfig
 

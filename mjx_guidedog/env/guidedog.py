@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from brax.envs.base import Env, State
-from mujoco import mjx
+from .._mjx import mjx
 
 from .. import quat as Q
 from .. import robot
