@@ -25,7 +25,7 @@ from pathlib import Path
 
 from . import config as config_lib
 from .errors import GuidedogInputError, cli_main
-from .stages import prepare_run_dir
+from .stages import check_env_inputs, prepare_run_dir
 
 STAGES = ("pretrain", "classifier", "finetune", "residual")
 
@@ -85,6 +85,8 @@ def main(argv=None) -> int:
     if args.print_config:
         print(json.dumps(config_lib.to_dict(cfg), indent=2, sort_keys=True))
         return 0
+    if hasattr(cfg, "env"):
+        check_env_inputs(cfg.env)  # bad files fail here, before anything is written
     run_dir = args.workdir or Path("runs") / mod.default_run_name(cfg)
     prepare_run_dir(run_dir, cfg, args.allow_config_change)
     return mod.run(cfg, run_dir)

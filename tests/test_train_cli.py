@@ -108,3 +108,12 @@ def test_bad_flags_give_one_line_and_exit_2(tmp_path, args, needle):
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_bad_motion_file_fails_before_the_run_dir_exists(tmp_path):
+    bad = tmp_path / "bad_clip.txt"
+    bad.write_text('{"LoopMode": "Wrap", "FrameDuration": 0.0167, "Frames": [[0, 0, 0.3]]}')
+    wd = tmp_path / "run"
+    r = _run(["--workdir", str(wd), "--set", f"env.motion_file={bad}"], timeout=180)
+    assert r.returncode == 2 and "bad_clip.txt" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not wd.exists()

@@ -24,6 +24,21 @@ def backend_is_accelerator() -> bool:
     return jax.default_backend() in ("gpu", "tpu", "cuda", "rocm")
 
 
+def check_env_inputs(env_cfg) -> None:
+    """Read every file an EnvConfig names (model, motion clip, gait recordings when used) so that
+    a bad one is reported before a run directory is created."""
+    from .. import robot
+    from ..motion import default_clip_path, load_clip
+
+    model = robot.load_model(env_cfg.model_file or None)
+    robot.robot_spec(model, env_cfg.model_file or None)
+    load_clip(env_cfg.motion_file or default_clip_path())
+    if env_cfg.perturb.mode in ("gait", "both"):
+        from ..gait import load_bank
+
+        load_bank(env_cfg.perturb.gait_split, dt=env_cfg.control.ctrl_dt)
+
+
 def prepare_run_dir(run_dir: Path, cfg, allow_config_change: bool) -> bool:
     """Create run_dir with config.json, or check an existing one. Returns True when resuming.
 
