@@ -299,3 +299,25 @@ def test_mjx_matches_c_mujoco_for_the_same_torques(plain_env):
     assert np.abs(qm[:, 0:3] - qc[:, 0:3]).max() < 0.002
     assert np.abs(qm[:, env.qadr] - qc[:, env.qadr]).max() < 0.02
     assert qc[:, 2].min() > 0.2  # the robot stayed standing: a meaningful comparison
+
+
+def test_reference_state_initialisation():
+    """episode.reference_init_prob = 1: the episode starts in the reference pose and velocities
+    (feet on the ground, the anchored reference equal to the robot), so every term is ~1 at reset."""
+    import dataclasses
+
+    from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
+
+    env = GuideDogEnv(EnvConfig(episode=EpisodeConfig(reference_init_prob=1.0)))
+    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    ex = s.info["env"]
+    ref = env.reference(ex, ex.t_ref0)
+    qpos, qvel = s.pipeline_state.qpos, s.pipeline_state.qvel
+    np.testing.assert_allclose(qpos[0:3], ref.root_pos, atol=1e-5)
+    np.testing.assert_allclose(qpos[env.qadr], ref.joints, atol=1e-6)
+    np.testing.assert_allclose(qvel[0:3], ref.root_lin_vel, atol=1e-5)
+    terms = env.reward_terms(qpos, qvel, ref, ex.torque, ex.perturb.feedback)
+    for k in ("pose", "joint_vel", "end_effector", "root_pose", "root_vel"):
+        assert float(terms[k]) > 0.999, k
+    feet_z = qpos[2] + Q.rotate(qpos[3:7], robot.foot_positions(env.spec, qpos[env.qadr]))[:, 2]
+    assert float(jnp.min(feet_z)) == pytest.approx(robot.FOOT_RADIUS, abs=0.003)

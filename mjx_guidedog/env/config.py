@@ -89,6 +89,10 @@ class EpisodeConfig:
     curriculum_env_steps: int = 2_000_000
     warmup_s: float = 0.3  # s of PD on the default pose before the episode (settled once, see env)
     start_phase_max_s: float = 0.3  # reference start phase ~ U(0, this) s
+    # Reference state initialisation (MI/DeepMimic): with this probability an episode starts in the
+    # reference pose and velocities at its start phase instead of the settled default pose. FT's
+    # pre-training uses 0 (always the default pose); raising it speeds up imitation learning.
+    reference_init_prob: float = 0.0
     max_root_pos_error: float = 1.0  # m
     max_root_rot_error: float = 1.5707963  # rad (pi/2)
     joint_limit_margin: float = 0.02  # rad beyond the limit ends the episode
@@ -103,6 +107,8 @@ class EpisodeConfig:
             return "episode.max_steps and episode.curriculum_start must be >= 1"
         if self.start_phase_max_s < 0:
             return "episode.start_phase_max_s must be >= 0"
+        if not 0.0 <= self.reference_init_prob <= 1.0:
+            return "episode.reference_init_prob must be in [0, 1]"
         return None
 
 

@@ -240,7 +240,8 @@ class GuideDogEnv(Env):
         return jnp.round(e.curriculum_start + (e.max_steps - e.curriculum_start) * p ** 3).astype(jnp.int32)
 
     def reset(self, rng: jax.Array, step_count: jax.Array | int = 0, start_phase=None) -> State:
-        """A new episode from the settled default pose; the reference starts at `start_phase` s
+        """A new episode from the settled default pose (or, with probability
+        episode.reference_init_prob, the reference state); the reference starts at `start_phase` s
         into the clip (default: U(0, episode.start_phase_max_s))."""
         k_dr, k_phase, k_pert, k_next = jax.random.split(rng, 4)
         dr = self.randomizer.sample(k_dr)
@@ -249,6 +250,15 @@ class GuideDogEnv(Env):
         t0 = jax.random.uniform(k_phase, (), minval=0.0, maxval=self.cfg.episode.start_phase_max_s)
         if start_phase is not None:
             t0 = jnp.asarray(start_phase, jnp.float32)
+        p_ref = self.cfg.episode.reference_init_prob
+        if p_ref > 0:  # static: no cost when off
+            f = motion.frame_at(self.clip, t0)
+            q_ref = qpos.at[0:2].set(0.0).at[2].set(f.root_pos[2]).at[3:7].set(f.root_quat).at[self.qadr].set(f.joints)
+            v_ref = jnp.zeros_like(qvel).at[0:3].set(f.root_lin_vel).at[3:6].set(
+                Q.rotate_inv(f.root_quat, f.root_ang_vel)).at[self.dadr].set(f.joint_vel)
+            use = jax.random.uniform(jax.random.fold_in(k_phase, 1)) < p_ref
+            qpos, qvel = jnp.where(use, q_ref, qpos), jnp.where(use, v_ref, qvel)
+            data = data.replace(qpos=qpos, qvel=qvel)
         q = qpos[self.qadr]
         sens = self.sensor(qpos, qvel)
         default = jnp.asarray(robot.DEFAULT_POSE, jnp.float32)
