@@ -37,11 +37,14 @@ class REDQConfig:
     batch_size: int = 512
     critic_lr: float = 3e-4
     actor_lr: float = 3e-4
-    alpha_lr: float = 3e-4
+    alpha_lr: float = 1e-3
     gamma: float = 0.95
     tau: float = 5e-3  # Polyak rate of the target networks
     critic_updates_per_actor_update: int = 20  # G (REDQ: critic UTD 20, actor UTD 1)
-    init_alpha: float = 0.1
+    # Initial SAC temperature. The imitation reward is at most 1 per step while a 12-D policy's
+    # entropy is O(10) nats, so SAC's usual 0.1-1 makes the entropy bonus outweigh the reward
+    # (seen on the GPU: entropy stayed at +7 and the reward fell); 0.005 keeps it a tie-breaker.
+    init_alpha: float = 0.005
     target_entropy: float | None = None  # default: -action_dim
     ft_exploration_std: float = 0.15  # normalised action units (FT)
     grad_clip: float = 0.0  # global-norm clip of each gradient; 0 = off

@@ -3,9 +3,10 @@
     python -m mjx_guidedog.train --stage pretrain [--perturb none|gait|random|both] [--preset cpu|gpu|smoke]
 
 Presets (the default is sized to the machine: "gpu" when JAX sees an accelerator, else "cpu"):
-  cpu    about 10 minutes on 2 CPU cores: 32 envs, smaller networks (256, 256), 10 critics; enough
-         to rise clearly above a random policy, not to walk.
-  gpu    one GPU: 2048 envs, FT's network sizes (512, 256), 10 critics, batch 4096; the full run.
+  cpu    about 10 minutes on 2 CPU cores: 32 envs, smaller networks (256, 256), 10 critics, 200k env
+         steps; enough to rise above a random policy, not to walk.
+  gpu    one GPU: 2048 envs, FT's network sizes (512, 256), 10 critics, 64 critic updates of batch
+         4096 per 16384 new transitions (sample reuse 16), 60M env steps (~15 min on an H100).
   smoke  seconds, for CI: tiny networks and budget.
 Domain randomisation (REFERENCE §7) is on in every preset except smoke, and the episode-length
 curriculum (50 -> 600 steps, cubic) runs over the first half of the budget.
@@ -46,17 +47,18 @@ def _env(curriculum_env_steps: int, dr: bool = True) -> EnvConfig:
 
 PRESETS = {
     "cpu": PretrainConfig(
-        env=_env(150_000),
+        env=_env(100_000),
         redq=REDQConfig(critic_hidden=(256, 256), actor_hidden=(256, 256), batch_size=256,
                         critic_updates_per_actor_update=4),
-        train=LoopConfig(total_env_steps=300_000, num_envs=32, steps_per_iter=16, critic_updates_per_iter=8,
-                         initial_random_steps=10_000, replay_capacity=300_000, log_every=5, eval_every=100,
+        train=LoopConfig(total_env_steps=200_000, num_envs=32, steps_per_iter=16, critic_updates_per_iter=16,
+                         initial_random_steps=10_000, replay_capacity=200_000, log_every=5, eval_every=100,
                          eval_episodes=16, eval_steps=600, checkpoint_every=50),
     ),
+    # The configuration of the H100 run in experiments/results/pretrain_gpu_h100 (sample reuse 16).
     "gpu": PretrainConfig(
-        env=_env(20_000_000),
+        env=_env(10_000_000),
         redq=REDQConfig(batch_size=4096, critic_updates_per_actor_update=4),
-        train=LoopConfig(total_env_steps=60_000_000, num_envs=2048, steps_per_iter=8, critic_updates_per_iter=16,
+        train=LoopConfig(total_env_steps=60_000_000, num_envs=2048, steps_per_iter=8, critic_updates_per_iter=64,
                          initial_random_steps=100_000, replay_capacity=2_000_000, log_every=10, eval_every=200,
                          eval_episodes=100, eval_steps=600, checkpoint_every=200),
     ),
