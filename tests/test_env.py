@@ -321,3 +321,33 @@ def test_reference_state_initialisation():
         assert float(terms[k]) > 0.999, k
     feet_z = qpos[2] + Q.rotate(qpos[3:7], robot.foot_positions(env.spec, qpos[env.qadr]))[:, 2]
     assert float(jnp.min(feet_z)) == pytest.approx(robot.FOOT_RADIUS, abs=0.003)
+
+
+def test_reactive_feedback_force_vanishes_when_the_robot_follows():
+    from mjx_guidedog.env.config import PerturbConfig
+
+    cfg = PerturbConfig(mode="feedback", feedback_model="reactive", feedback_off_s=(0.033, 0.033),
+                        feedback_on_s=(3.0, 3.0))
+    dt = 0.033
+    p = perturbations.Perturber(cfg, dt, None, 0.0, np.zeros(3), [1])
+    v0 = jnp.array([0.9, 0.0])  # walking forward at 0.9 m/s, heading +x
+    for follow in (True, False):
+        ps = p.init(jax.random.PRNGKey(0), jnp.zeros(12), jnp.asarray(0.26), jnp.zeros(2), jnp.asarray(0.0))
+        pos = jnp.zeros(2)
+        ps = p.step(ps, jax.random.PRNGKey(1), jnp.zeros(12), jnp.asarray(0.26), pos, v0, jnp.asarray(0.0))
+        assert bool(ps.feedback.interval.active)
+        intent = int(ps.feedback.intent)
+        cmd = np.asarray(ps.feedback.hand_vel)
+        dv = {0: [-0.4, 0], 1: [0.3, 0], 2: [0, 0.3], 3: [0, -0.3]}[intent]
+        np.testing.assert_allclose(cmd, np.asarray(v0) + dv, atol=1e-6)  # the intended velocity
+        vel = jnp.asarray(cmd) if follow else v0
+        forces = []
+        for i in range(30):
+            forces.append(float(jnp.linalg.norm(p.handle_force(ps, jnp.asarray(0.0), pos, vel))))
+            pos = pos + vel * dt
+            ps = p.step(ps, jax.random.PRNGKey(2 + i), jnp.zeros(12), jnp.asarray(0.26), pos, vel, jnp.asarray(0.0))
+        if follow:
+            assert max(forces) < 1e-3
+        else:  # the robot ignores the person: the spring stretches, the force grows to the cap
+            assert forces[0] == pytest.approx(30.0 * np.linalg.norm(dv), rel=1e-3)
+            assert forces[-1] == pytest.approx(cfg.feedback_force_n[1], rel=1e-3)

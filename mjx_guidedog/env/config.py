@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-PerturbMode = Literal["none", "gait", "random", "both", "feedback"]
+PerturbMode = Literal["none", "gait", "random", "both", "feedback", "feedback+random"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,6 +135,18 @@ class PerturbConfig:
     # the robot). Magnitude ~ U(feedback_force_n) N with a `feedback_ramp_s` s linear ramp.
     feedback_force_n: tuple[float, float] = (10.0, 30.0)
     feedback_ramp_s: float = 0.3
+    # "constant": the force above, whatever the robot does. "reactive" (the fine-tuning stages): the
+    # person's hand is a point that, from the onset, moves with the robot's velocity at onset plus
+    # the intent's change (slow down by feedback_slow_mps, speed up by feedback_fast_mps, step
+    # sideways at feedback_turn_mps); the handle is coupled to it by a spring-damper
+    # (feedback_stiffness N/m, feedback_damping N s/m, horizontal, |F| capped at feedback_force_n[1]).
+    # A robot that follows the hand feels no force: what "following the human" means here.
+    feedback_model: Literal["constant", "reactive"] = "constant"
+    feedback_stiffness: float = 60.0
+    feedback_damping: float = 30.0
+    feedback_slow_mps: float = 0.4
+    feedback_fast_mps: float = 0.3
+    feedback_turn_mps: float = 0.3
 
     def validate(self):
         for name in ("gait_on_s", "gait_off_s", "push_on_s", "push_off_s", "feedback_on_s",

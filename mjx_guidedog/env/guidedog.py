@@ -277,7 +277,7 @@ class GuideDogEnv(Env):
             torque=torque,
             torque_last=torque,
             handle_force=jnp.zeros(3),
-            perturb=self.perturber.init(k_pert, torque, qpos[2]),
+            perturb=self.perturber.init(k_pert, torque, qpos[2], self._handle(qpos)[:2], Q.yaw(qpos[3:7])),
             dr=dr,
             ep_return=jnp.asarray(0.0),
             classifier=jnp.asarray(0.0),
@@ -304,8 +304,9 @@ class GuideDogEnv(Env):
         # 1. external forces for this control step (zero-order hold)
         root, rquat = data.qpos[0:3], data.qpos[3:7]
         yaw = Q.yaw(rquat)
-        f_handle = self.perturber.handle_force(ex.perturb, yaw)
         handle_w = root + Q.rotate(rquat, jnp.asarray(self.handle_local))
+        handle_v = self._handle_velocity(data.qpos, data.qvel)
+        f_handle = self.perturber.handle_force(ex.perturb, yaw, handle_w[:2], handle_v[:2])
         com_w = root + Q.rotate(rquat, jnp.asarray(self.harness_com_local))
         xfrc = jnp.zeros((self.mj_model.nbody, 6)).at[self.spec.harness_body].add(
             perturbations.wrench_at_point(f_handle, handle_w, com_w))
@@ -374,7 +375,8 @@ class GuideDogEnv(Env):
         reward = jnp.where(unstable | ~jnp.isfinite(reward), 0.0, reward)
 
         # 7. perturbation samplers, histories, observation
-        perturb = self.perturber.step(ex.perturb, k_pert, torque, qpos[2])
+        perturb = self.perturber.step(ex.perturb, k_pert, torque, qpos[2], self._handle(qpos)[:2], qvel[0:2],
+                                      Q.yaw(quat))
         latency = ex.dr.latency
         delayed = self._delayed(ring, latency)
         ex = ex.replace(
@@ -440,6 +442,15 @@ class GuideDogEnv(Env):
             "force": rewards.force(torque, fb.ref_torque, rc.force_lambda),
             "height": rewards.height(qpos[2], fb.ref_height, rc.height_lambda),
         }
+
+    def _handle(self, qpos):
+        """World position of the harness handle (m)."""
+        return qpos[0:3] + Q.rotate(qpos[3:7], jnp.asarray(self.handle_local))
+
+    def _handle_velocity(self, qpos, qvel):
+        """World velocity of the handle: v_root + omega x (p_handle - p_root) (m/s)."""
+        arm = Q.rotate(qpos[3:7], jnp.asarray(self.handle_local))
+        return qvel[0:3] + jnp.cross(Q.rotate(qpos[3:7], qvel[3:6]), arm)
 
     def _knees(self, q):
         """Knee points (calf body origins) in the trunk frame, (4, 3) m."""

@@ -12,7 +12,10 @@ an "off" interval so the robot first gets going.
             the COM of a random robot body (trunk, a hip, thigh or calf), constant over the interval.
   feedback  a person's intentional feedback at the handle, labelled: 0 pull back (slow down),
             1 push forward, 2 twist left, 3 twist right (lateral force at the handle, which sits
-            0.30 m behind the trunk origin, so it yaws the robot), ramped in over feedback_ramp_s.
+            0.30 m behind the trunk origin, so it yaws the robot). Two models: "constant" (a force
+            of fixed magnitude ramped in over feedback_ramp_s) and "reactive" (a spring-damper to
+            the person's hand, which moves with the intended velocity: the force vanishes when the
+            robot follows; used by the fine-tuning stages).
 
 Forces act at points off the body's COM; MuJoCo's `xfrc_applied` is a wrench at the body COM, so
 the torque (p - com) x F is added (see `wrench_at_point`). Forces are held constant over a control
@@ -61,6 +64,10 @@ class FeedbackState:
     magnitude: jax.Array  # () N
     ref_torque: jax.Array  # (12,) joint torques just before the force began (N m), for r_f
     ref_height: jax.Array  # () trunk height just before the force began (m), for r_h
+    hand_pos: jax.Array  # (2,) reactive model: the person's hand, world x, y (m)
+    hand_vel: jax.Array  # (2,) its velocity (m/s), fixed from the onset
+    ref_velocity: jax.Array  # (2,) robot velocity just before the onset (m/s): "follows" is measured against it
+    ref_yaw: jax.Array  # () robot heading just before the onset (rad)
 
 
 @flax.struct.dataclass
@@ -100,6 +107,11 @@ def wrench_at_point(force: jax.Array, point: jax.Array, com: jax.Array) -> jax.A
     return jnp.concatenate([force, jnp.cross(point - com, force)])
 
 
+def _rot2(v, yaw):
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+
+
 def heading_to_world(v: jax.Array, yaw: jax.Array) -> jax.Array:
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     return jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
@@ -115,13 +127,15 @@ class Perturber:
         mode = cfg.mode
         self.gait_on = mode in ("gait", "both")
         self.push_on = mode in ("random", "both")
-        self.feedback_on = mode == "feedback"
+        self.feedback_on = mode in ("feedback", "feedback+random")
+        self.push_on = self.push_on or mode == "feedback+random"
+        self.reactive = cfg.feedback_model == "reactive"
         self.bank = gait_bank
         self.gain = float(gait_gain) * cfg.gait_gain_scale
         self.mask = jnp.asarray(gait_mask, jnp.float32)
         self.push_bodies = jnp.asarray(push_bodies, jnp.int32)
 
-    def init(self, key, torque: jax.Array, height: jax.Array) -> PerturbState:
+    def init(self, key, torque: jax.Array, height: jax.Array, handle_xy=None, yaw=None) -> PerturbState:
         c, dt = self.cfg, self.ctrl_dt
         k = jax.random.split(key, 3)
         z = jnp.asarray(0, jnp.int32)
@@ -130,11 +144,16 @@ class Perturber:
             push=PushState(interval_init(k[1], c.push_off_s, dt), body=self.push_bodies[0],
                            force=jnp.zeros(3)),
             feedback=FeedbackState(interval_init(k[2], c.feedback_off_s, dt), intent=z,
-                                   magnitude=jnp.asarray(0.0), ref_torque=torque, ref_height=height),
+                                   magnitude=jnp.asarray(0.0), ref_torque=torque, ref_height=height,
+                                   hand_pos=jnp.zeros(2) if handle_xy is None else handle_xy,
+                                   hand_vel=jnp.zeros(2), ref_velocity=jnp.zeros(2),
+                                   ref_yaw=jnp.asarray(0.0) if yaw is None else yaw),
         )
 
-    def step(self, ps: PerturbState, key, torque: jax.Array, height: jax.Array) -> PerturbState:
-        """Advance all samplers by one control step. torque/height: the step just finished."""
+    def step(self, ps: PerturbState, key, torque: jax.Array, height: jax.Array, handle_xy=None,
+             velocity_xy=None, yaw=None) -> PerturbState:
+        """Advance all samplers by one control step. torque/height: the step just finished;
+        handle_xy / velocity_xy (trunk) / yaw: the robot now (needed by the reactive model)."""
         c, dt = self.cfg, self.ctrl_dt
         k = jax.random.split(key, 8)
         # gait
@@ -165,14 +184,28 @@ class Perturber:
         magn = jnp.where(fstart, jax.random.uniform(km, (), minval=c.feedback_force_n[0],
                                                    maxval=c.feedback_force_n[1]), fb.magnitude)
         tracking = ~fb.interval.active
+        hand_pos, hand_vel, ref_vel, ref_yaw = fb.hand_pos, fb.hand_vel, fb.ref_velocity, fb.ref_yaw
+        if self.reactive:
+            # the hand starts at the handle with the robot's velocity plus the intent's change, in
+            # the heading frame at onset, and then moves on at that velocity
+            c_ = self.cfg
+            dv = jnp.stack([jnp.array([-c_.feedback_slow_mps, 0.0]), jnp.array([c_.feedback_fast_mps, 0.0]),
+                            jnp.array([0.0, c_.feedback_turn_mps]), jnp.array([0.0, -c_.feedback_turn_mps])])[intent]
+            cmd = velocity_xy + _rot2(dv, yaw)
+            ref_vel = jnp.where(tracking, velocity_xy, ref_vel)
+            ref_yaw = jnp.where(tracking, yaw, ref_yaw)
+            hand_vel = jnp.where(fstart, cmd, hand_vel)
+            hand_pos = jnp.where(fstart, handle_xy, jnp.where(fiv.active, hand_pos + hand_vel * dt, handle_xy))
         feedback = FeedbackState(fiv, intent=intent.astype(jnp.int32), magnitude=magn,
                                  ref_torque=jnp.where(tracking, torque, fb.ref_torque),
-                                 ref_height=jnp.where(tracking, height, fb.ref_height))
+                                 ref_height=jnp.where(tracking, height, fb.ref_height),
+                                 hand_pos=hand_pos, hand_vel=hand_vel, ref_velocity=ref_vel, ref_yaw=ref_yaw)
         return PerturbState(gait=gait, push=push, feedback=feedback)
 
     # ------------------------------------------------------------------ forces of the current state
-    def handle_force(self, ps: PerturbState, yaw: jax.Array) -> jax.Array:
-        """(3,) world-frame force at the harness handle (N): gait + feedback."""
+    def handle_force(self, ps: PerturbState, yaw: jax.Array, handle_xy=None, handle_vel_xy=None) -> jax.Array:
+        """(3,) world-frame force at the harness handle (N): gait + feedback. The reactive
+        feedback model needs the handle's position and velocity (world x, y)."""
         f = jnp.zeros(3)
         if self.gait_on:
             from ..gait import force_at
@@ -181,9 +214,16 @@ class Perturber:
             f = f + jnp.where(ps.gait.interval.active, heading_to_world(fg, yaw), 0.0)
         if self.feedback_on:
             fb = ps.feedback
-            ramp = jnp.clip((fb.interval.elapsed + 1) * self.ctrl_dt / max(self.cfg.feedback_ramp_s, 1e-6), 0, 1)
-            ff = INTENT_DIRECTIONS[fb.intent] * fb.magnitude * ramp
-            f = f + jnp.where(fb.interval.active, heading_to_world(ff, yaw), 0.0)
+            if self.reactive:
+                c = self.cfg
+                fxy = c.feedback_stiffness * (fb.hand_pos - handle_xy) + c.feedback_damping * (fb.hand_vel - handle_vel_xy)
+                n = jnp.linalg.norm(fxy)
+                fxy = fxy * jnp.minimum(1.0, c.feedback_force_n[1] / jnp.maximum(n, 1e-6))
+                f = f + jnp.where(fb.interval.active, jnp.concatenate([fxy, jnp.zeros(1)]), 0.0)
+            else:
+                ramp = jnp.clip((fb.interval.elapsed + 1) * self.ctrl_dt / max(self.cfg.feedback_ramp_s, 1e-6), 0, 1)
+                ff = INTENT_DIRECTIONS[fb.intent] * fb.magnitude * ramp
+                f = f + jnp.where(fb.interval.active, heading_to_world(ff, yaw), 0.0)
         return f
 
     def push_force(self, ps: PerturbState) -> tuple[jax.Array, jax.Array]:
