@@ -101,3 +101,38 @@ def load_policy(path: str | Path) -> tuple[dict, dict, dict]:
     if cfg_path.is_file():
         meta["config"] = json.loads(cfg_path.read_text())
     return state["actor"], state["normalizer"], meta
+
+
+# ------------------------------------------------------------------ any pytree (the agent state)
+def save_tree(path: str | Path, tree, meta: dict) -> None:
+    """A pytree's leaves (by position) + JSON meta; restore with `load_tree(path, template)`. Used
+    for the final REDQ agent (actor, critics, targets, optimiser states) that fine-tuning starts
+    from."""
+    path = Path(path)
+    leaves = {str(i): np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(tree))}
+    blob = flax.serialization.msgpack_serialize({"leaves": leaves, "meta": json.dumps(meta, sort_keys=True)})
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(blob)
+    tmp.replace(path)
+
+
+def load_tree(path: str | Path, template):
+    """(tree in the template's structure, meta); shapes must match the template."""
+    path = Path(path)
+    try:
+        d = flax.serialization.msgpack_restore(path.read_bytes())
+        saved, meta = d["leaves"], json.loads(d["meta"])
+    except FileNotFoundError:
+        raise GuidedogInputError(path, "file not found") from None
+    except Exception as e:
+        raise GuidedogInputError(path, f"not a saved tree ({type(e).__name__}: {e})") from None
+    leaves, treedef = jax.tree_util.tree_flatten(template)
+    if len(saved) != len(leaves):
+        raise GuidedogInputError(path, f"holds {len(saved)} arrays, the expected structure {len(leaves)}")
+    out = []
+    for i, ref in enumerate(leaves):
+        x = np.asarray(saved[str(i)])
+        if x.shape != np.shape(ref):
+            raise GuidedogInputError(path, f"array {i} has shape {x.shape}, expected {np.shape(ref)}")
+        out.append(jax.numpy.asarray(x, dtype=ref.dtype))
+    return jax.tree_util.tree_unflatten(treedef, out), meta

@@ -9,6 +9,8 @@
     --workdir DIR        the run directory (default runs/<stage>-<perturb>-s<seed>); the same command
                          with the same workdir resumes from its last complete checkpoint
     --set key=value      dotted config overrides, repeatable (e.g. --set redq.batch_size=1024)
+    --init PATH          the pre-trained run a fine-tuning stage starts from
+    --classifier PATH    a trained classifier.msgpack (finetune input, residual starting point)
     --allow-config-change  continue a workdir whose saved config differs
     --print-config       print the resolved config and exit
 
@@ -46,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--init", type=Path, default=None,
                    help="pre-trained run (finetune/residual) or policy to use (classifier)")
+    p.add_argument("--classifier", type=Path, default=None,
+                   help="a trained classifier.msgpack (finetune: observation input; residual: starting point)")
     p.add_argument("--allow-config-change", action="store_true")
     p.add_argument("--print-config", action="store_true")
     return p
@@ -87,6 +91,8 @@ def main(argv=None) -> int:
         return 0
     if hasattr(cfg, "env"):
         check_env_inputs(cfg.env)  # bad files fail here, before anything is written
+    if hasattr(mod, "check_inputs"):
+        mod.check_inputs(cfg)
     run_dir = args.workdir or Path("runs") / mod.default_run_name(cfg)
     prepare_run_dir(run_dir, cfg, args.allow_config_change)
     return mod.run(cfg, run_dir)

@@ -66,3 +66,10 @@ def test_weights_pretrain_and_finetune():
             ft.w_height) == (0.45, 0.04, 0.2, 0.15, 0.1, 0.05, 0.01)
     terms = {k: 0.0 for k in rewards.TERMS} | {"force": 1.0, "height": 1.0}
     assert float(rewards.weighted_sum(terms, ft)) == pytest.approx(0.06)
+    assert pre.w_follow == 0 and ft.w_follow == 0  # the follow term is ours (residual stage) only
+
+
+def test_follow_term():
+    assert float(rewards.follow(0.0, 10.0)) == pytest.approx(1.0)
+    assert float(rewards.follow(10.0, 10.0)) == pytest.approx(math.exp(-1.0), rel=1e-6)
+    assert float(rewards.follow(20.0, 10.0)) == pytest.approx(math.exp(-4.0), rel=1e-5)

@@ -60,10 +60,14 @@ class RewardConfig:
     # torso height deviation of 5 cm (1/0.0025 per m^2).
     force_lambda: float = 0.01
     height_lambda: float = 400.0
+    # Follow term (our addition for the residual stage): exp(-(|F_handle| / follow_scale_n)^2), the
+    # person's force at the handle (gait + feedback). 0 in pre-training and in the paper's eq. 2.
+    w_follow: float = 0.0
+    follow_scale_n: float = 10.0
 
     def validate(self):
         ks = (self.k_pose, self.k_joint_vel, self.k_end_effector, self.k_root_pose, self.k_root_vel,
-              self.force_lambda, self.height_lambda)
+              self.force_lambda, self.height_lambda, self.follow_scale_n)
         if min(ks) < 0:
             return "reward scales and lambdas must be >= 0"
         return None
@@ -72,7 +76,7 @@ class RewardConfig:
     def max_step_reward(self) -> float:
         """Largest possible reward per step (every term = 1): normalises returns."""
         return (self.w_pose + self.w_joint_vel + self.w_end_effector + self.w_root_pose
-                + self.w_root_vel + self.w_force + self.w_height)
+                + self.w_root_vel + self.w_force + self.w_height + self.w_follow)
 
 
 FINETUNE_REWARD = RewardConfig(w_pose=0.45, w_joint_vel=0.04, w_end_effector=0.2, w_root_pose=0.15,

@@ -34,8 +34,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from brax.envs.base import Env, State
-from .._mjx import mjx
+from .._mjx import mjx  # before brax, which imports mujoco.mjx too
+
+from brax.envs.base import Env, State  # noqa: E402
 
 from .. import quat as Q
 from .. import robot
@@ -354,7 +355,7 @@ class GuideDogEnv(Env):
         # 5. reward terms
         torque = jnp.mean(taus, 0)
         q, quat = qpos[self.qadr], qpos[3:7]
-        terms = self.reward_terms(qpos, qvel, ref, torque, ex.perturb.feedback)
+        terms = self.reward_terms(qpos, qvel, ref, torque, ex.perturb.feedback, f_handle)
         reward = rewards.weighted_sum(terms, self.cfg.reward)
         v_world = qvel[0:3]
 
@@ -424,7 +425,7 @@ class GuideDogEnv(Env):
                   "env": jax.tree_util.tree_map(pick, fresh.info["env"], ex)},
         ))
 
-    def reward_terms(self, qpos, qvel, ref: motion.RefFrame, torque, fb) -> dict[str, jax.Array]:
+    def reward_terms(self, qpos, qvel, ref: motion.RefFrame, torque, fb, handle_force=None) -> dict[str, jax.Array]:
         """The unscaled reward terms (rewards.py) of a robot state against a world-frame reference."""
         q, qd, quat = qpos[self.qadr], qvel[self.dadr], qpos[3:7]
         feet = robot.foot_positions(self.spec, q)
@@ -441,6 +442,8 @@ class GuideDogEnv(Env):
             "root_vel": rewards.root_vel(qvel[0:3], w_world, ref.root_lin_vel, ref.root_ang_vel, rc.k_root_vel),
             "force": rewards.force(torque, fb.ref_torque, rc.force_lambda),
             "height": rewards.height(qpos[2], fb.ref_height, rc.height_lambda),
+            "follow": rewards.follow(jnp.linalg.norm(jnp.zeros(3) if handle_force is None else handle_force),
+                                     rc.follow_scale_n),
         }
 
     def _handle(self, qpos):

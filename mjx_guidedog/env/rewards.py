@@ -8,10 +8,11 @@ Imitation terms (REFERENCE §4 = FT = MI; PAPER eq. 1 weights):
                   dz: world foot height difference
   root_pose       exp(-k (||p - p_ref||^2 + 0.5 theta^2))             k = 20, theta = angle(q_ref q^-1)
   root_vel        exp(-k (||v - v_ref||^2 + 0.1 ||w - w_ref||^2))     k = 2, world frame
-Fine-tuning terms (PAPER eq. 2-4):
+Fine-tuning terms (PAPER eq. 2-4; follow is ours, for the residual stage):
   force           exp(-lambda_f ||tau_ref - tau||^2)    tau_ref: joint torques just before the
                                                         feedback force began (N m)
   height          exp(-lambda_h (h_ref - h)^2)          h_ref: torso height just before (m)
+  follow          exp(-(|F_handle| / s)^2)              the person's force at the handle (N)
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import jax.numpy as jnp
 
 from .. import quat as Q
 
-TERMS = ("pose", "joint_vel", "end_effector", "root_pose", "root_vel", "force", "height")
+TERMS = ("pose", "joint_vel", "end_effector", "root_pose", "root_vel", "force", "height", "follow")
 
 
 def pose(q, q_ref, k=5.0):
@@ -56,8 +57,13 @@ def height(h, h_ref, lam):
     return jnp.exp(-lam * jnp.square(h_ref - h))
 
 
+def follow(handle_force_norm, scale_n):
+    """exp(-(|F| / scale)^2): 1 when the person's hand applies no force at the handle."""
+    return jnp.exp(-jnp.square(handle_force_norm / scale_n))
+
+
 def weighted_sum(terms: dict[str, jax.Array], cfg) -> jax.Array:
     w = {"pose": cfg.w_pose, "joint_vel": cfg.w_joint_vel, "end_effector": cfg.w_end_effector,
          "root_pose": cfg.w_root_pose, "root_vel": cfg.w_root_vel, "force": cfg.w_force,
-         "height": cfg.w_height}
+         "height": cfg.w_height, "follow": cfg.w_follow}
     return sum(w[k] * terms[k] for k in TERMS)

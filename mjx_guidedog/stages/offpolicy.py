@@ -86,12 +86,19 @@ class TrainState:
     key: jax.Array
     env_steps: jax.Array  # () int32 total env steps
     updates: jax.Array  # () int32 total critic updates
+    cls_carry: object = None  # streaming classifier state (finetune with a classifier), else None
 
 
 class OffPolicyTrainer:
     """Builds the jitted iteration functions for one (env config, REDQ config, loop config)."""
 
-    def __init__(self, env_cfg: EnvConfig, redq_cfg: REDQConfig, loop: LoopConfig):
+    def __init__(self, env_cfg: EnvConfig, redq_cfg: REDQConfig, loop: LoopConfig, classifier=None):
+        """classifier: optional (params, meta) of a trained perturbation classifier (frozen): its
+        streaming output P(human force) is written into each observation's classifier slot
+        (env_cfg.obs.classifier_input must be on)."""
+        if classifier is not None and not env_cfg.obs.classifier_input:
+            raise ValueError("a classifier needs env.obs.classifier_input = true")
+        self.classifier = classifier
         G = redq_cfg.critic_updates_per_actor_update
         if loop.critic_updates_per_iter % G:
             raise ValueError(f"train.critic_updates_per_iter ({loop.critic_updates_per_iter}) must be a "
@@ -119,10 +126,27 @@ class OffPolicyTrainer:
             key=k_run,
             env_steps=jnp.zeros((), jnp.int32),
             updates=jnp.zeros((), jnp.int32),
+            cls_carry=self._cls_init(),
         )
         # every leaf its own buffer: the iteration donates them, and a buffer shared by two leaves
         # (targets initialised to the online networks, obs == last_obs at reset) cannot be donated twice
         return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), ts)
+
+    def _cls_init(self):
+        if self.classifier is None:
+            return None
+        from ..agents import classifier as clf
+
+        params, meta = self.classifier
+        return clf.stream_init(params, window=meta.get("window"), batch_shape=(self.loop.num_envs,))
+
+    def _cls_step(self, carry, state):
+        """Stream the classifier on the step just taken and write P(human) into the observations."""
+        from ..agents import classifier as clf
+
+        params, meta = self.classifier
+        carry, prob = clf.env_stream_step(params, carry, self.env, state, tuple(meta.get("features", ("torque",))))
+        return carry, clf.write_classifier(self.env, state, prob)
 
     # -------------------------------------------------------------------------- iteration
     def _iterate(self, ts: TrainState, random: bool, learn: bool):
@@ -130,21 +154,28 @@ class OffPolicyTrainer:
         key, k_collect, k_update = jax.random.split(ts.key, 3)
 
         def env_step(carry, k):
-            state = carry
+            state, cls_carry = carry
             if random:
                 a = jax.random.uniform(k, (l.num_envs, self.act_dim), minval=-1.0, maxval=1.0)
             else:
                 a = agent.explore(ts.agent.actor, nz.normalize(ts.norm, state.obs), k)
             nxt = jax.vmap(env.step)(state, a)
+            next_obs = nxt.info["last_obs"]
+            if self.classifier is not None:
+                cls_carry, nxt = self._cls_step(cls_carry, nxt)
+                # the true next observation carries the new classifier output too (an ended
+                # episode's keeps the previous step's)
+                next_obs = jnp.where(nxt.done[:, None] > 0, next_obs, nxt.obs)
             failure = nxt.done * (1.0 - nxt.info["truncation"])
             tr = replay.Transition(obs=state.obs, action=a, reward=nxt.reward,
-                                   next_obs=nxt.info["last_obs"], discount=1.0 - failure)
+                                   next_obs=next_obs, discount=1.0 - failure)
             m = {"reward": nxt.reward, "done": nxt.done, "fell": nxt.metrics["fell"],
                  "ep_return_sum": nxt.metrics["episode_return"], "ep_length_sum": nxt.metrics["episode_length"],
                  "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"]}
-            return nxt, (tr, m)
+            return (nxt, cls_carry), (tr, m)
 
-        env_state, (trs, ms) = jax.lax.scan(env_step, ts.env, jax.random.split(k_collect, l.steps_per_iter))
+        (env_state, cls_carry), (trs, ms) = jax.lax.scan(env_step, (ts.env, ts.cls_carry),
+                                                         jax.random.split(k_collect, l.steps_per_iter))
         flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), trs)
         norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze))
         buffer = replay.insert(ts.buffer, flat)
@@ -163,7 +194,7 @@ class OffPolicyTrainer:
             metrics.update(um)
             updates = updates + self.loop.critic_updates_per_iter
         ts = TrainState(agent=agent_state, norm=norm, env=env_state, buffer=buffer, key=key,
-                        env_steps=ts.env_steps + l.insert_size, updates=updates)
+                        env_steps=ts.env_steps + l.insert_size, updates=updates, cls_carry=cls_carry)
         return ts, metrics
 
     # ------------------------------------------------------------------------- evaluation
@@ -176,6 +207,8 @@ class OffPolicyTrainer:
             def policy(params, obs, key):
                 actor, norm = params
                 return agent.act(actor, nz.normalize(norm, obs))
+            # (with a classifier, evaluation observations keep the classifier slot at its reset
+            # value 0: the progress evaluation measures imitation, the follow evaluation the rest)
 
             self._eval_env = env
             self._evaluator = make_evaluator(env, l.eval_episodes, l.eval_steps, policy)
@@ -196,6 +229,17 @@ class OffPolicyTrainer:
         return summarize(per, clip_speed=self._clip_speed(), max_step_reward=self.env_cfg.reward.max_step_reward,
                          steps=l.eval_steps)
 
+    # ------------------------------------------------------------------------ what is saved
+    def checkpoint_extras(self, ts: TrainState) -> dict:
+        """Named arrays beside the leaves in every checkpoint (what checkpoint.load_policy reads)."""
+        return {"actor": ts.agent.actor,
+                "normalizer": {"mean": ts.norm.mean, "var": ts.norm.var, "count": ts.norm.count}}
+
+    def save_final(self, ts: TrainState, run_dir: Path, meta: dict) -> None:
+        ckpt.save_policy(run_dir / "policy.msgpack", ts.agent.actor,
+                         {"mean": ts.norm.mean, "var": ts.norm.var, "count": ts.norm.count}, meta)
+        ckpt.save_tree(run_dir / "agent.msgpack", {"agent": ts.agent, "norm": ts.norm}, meta)
+
     def _clip_speed(self) -> float:
         from ..motion import forward_speed
 
@@ -213,8 +257,7 @@ def _leaves(ts: TrainState, with_buffer: bool):
 
 def save_checkpoint(mgr, trainer: OffPolicyTrainer, ts: TrainState, iteration: int, wall: float):
     with_buf = trainer.loop.checkpoint_buffer
-    state = {"leaves": _leaves(ts, with_buf), "actor": ts.agent.actor,
-             "normalizer": {"mean": ts.norm.mean, "var": ts.norm.var, "count": ts.norm.count}}
+    state = {"leaves": _leaves(ts, with_buf), **trainer.checkpoint_extras(ts)}
     meta = {"iteration": iteration, "env_steps": int(ts.env_steps), "updates": int(ts.updates),
             "wall_time_s": wall, "with_buffer": with_buf}
     ckpt.save(mgr, iteration, state, meta)
@@ -314,8 +357,7 @@ def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
                 {**final, "env_steps": int(ts.env_steps), "updates": int(ts.updates),
                  "wall_time_s": time.time() - t_start, "device": jax.devices()[0].device_kind}, indent=2))
             meta = {**stage_meta, "env_steps": int(ts.env_steps), "updates": int(ts.updates)}
-            ckpt.save_policy(run_dir / "policy.msgpack", ts.agent.actor,
-                             {"mean": ts.norm.mean, "var": ts.norm.var, "count": ts.norm.count}, meta)
+            trainer.save_final(ts, run_dir, meta)
         log.close()
         plot_curves(run_dir / "metrics.jsonl", run_dir / "learning_curve.png", CURVE_KEYS,
                     title=f"{desc}: {run_dir.name}")

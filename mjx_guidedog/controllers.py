@@ -1,0 +1,111 @@
+"""Controllers: what drives the robot in evaluation, as pure (carry, state) -> (carry, action) pieces.
+
+A controller has
+    init(num_envs) -> carry                     (e.g. the streaming classifier's LSTM state)
+    act(carry, state, key) -> action            (the batched env state before a step)
+    observe(carry, state) -> (carry, state)     (after env.step: stream the classifier, write
+                                                 P(human) into the state / observation)
+Three kinds (PAPER Fig. 5 and the fine-tuning variants):
+    PolicyController     a policy bundle (pre-trained: 160-D obs; fine-tuned: + classifier slot)
+    ResidualController   a frozen base policy + a residual actor that corrects its action from
+                         (base action, base features, classifier output), gated by P(human)
+Everything is jittable; the classifier is optional for PolicyController.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .agents import classifier as clf
+from .agents import networks as nets
+from .agents import normalizer as nz
+
+
+def base_forward(actor_params, obs_norm):
+    """The base actor's deterministic action tanh(mean) and its last hidden layer (the feature
+    vector of PAPER Fig. 5), from normalised observations (..., obs_dim)."""
+    layers = nets.dense_layers(actor_params)
+    h = obs_norm
+    for w, b in layers[:-1]:
+        h = jax.nn.relu(h @ w + b)
+    w, b = layers[-1]
+    out = h @ w + b
+    return jnp.tanh(out[..., : out.shape[-1] // 2]), h
+
+
+def residual_observation(base_actor, base_norm, obs, prob):
+    """[base action (12), base features (H), P(human) (1)] for raw base observations."""
+    a_base, feat = base_forward(base_actor, nz.normalize(base_norm, obs[..., : base_norm.mean.shape[-1]]))
+    return jnp.concatenate([a_base, feat, prob[..., None]], -1), a_base
+
+
+def compose(a_base, delta, prob, scale: float, gate: bool):
+    """Final action: the base action plus the scaled correction, gated by P(human) when `gate`."""
+    g = prob[..., None] if gate else 1.0
+    return jnp.clip(a_base + scale * g * delta, -1.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class ClassifierHook:
+    """A frozen classifier streamed over the env's joint torques."""
+
+    params: dict
+    window: int | None
+    features: tuple[str, ...] = ("torque",)
+
+    def init(self, num_envs):
+        return clf.stream_init(self.params, window=self.window, batch_shape=(num_envs,))
+
+    def observe(self, env, carry, state):
+        carry, prob = clf.env_stream_step(self.params, carry, env, state, self.features)
+        return carry, clf.write_classifier(env, state, prob)
+
+    @staticmethod
+    def from_file(path):
+        params, meta = clf.load_classifier(path)
+        return ClassifierHook(params, meta.get("window"), tuple(meta.get("features", ("torque",))))
+
+
+class PolicyController:
+    def __init__(self, env, policy, classifier: ClassifierHook | None = None):
+        self.env, self.policy, self.classifier = env, policy, classifier
+
+    def init(self, num_envs):
+        return self.classifier.init(num_envs) if self.classifier else None
+
+    def act(self, carry, state, key):
+        # a pre-trained policy in a fine-tuning env reads the first 160 values (its layout)
+        return self.policy.act(state.obs[..., : self.policy.obs_dim])
+
+    def observe(self, carry, state):
+        if self.classifier is None:
+            return carry, state
+        return self.classifier.observe(self.env, carry, state)
+
+
+class ResidualController:
+    """base policy (frozen) + residual actor (deterministic tanh(mean)) + classifier."""
+
+    def __init__(self, env, base_actor, base_norm, residual_actor_net, residual_params, residual_norm,
+                 classifier: ClassifierHook, scale: float, gate: bool = True, use_residual: bool = True):
+        self.env = env
+        self.base_actor, self.base_norm = base_actor, base_norm
+        self.net, self.params, self.norm = residual_actor_net, residual_params, residual_norm
+        self.classifier, self.scale, self.gate, self.use_residual = classifier, scale, gate, use_residual
+
+    def init(self, num_envs):
+        return self.classifier.init(num_envs)
+
+    def act(self, carry, state, key):
+        prob = state.info["env"].classifier
+        res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob)
+        if not self.use_residual:
+            return a_base
+        delta = nets.deterministic_action(self.net, self.params, nz.normalize(self.norm, res_obs))
+        return compose(a_base, delta, prob, self.scale, self.gate)
+
+    def observe(self, carry, state):
+        return self.classifier.observe(self.env, carry, state)

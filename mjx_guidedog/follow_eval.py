@@ -1,0 +1,132 @@
+"""Does the robot follow its human? Evaluation under feedback forces and under random pushes.
+
+Feedback episodes (reactive model, PerturbConfig.feedback_model="reactive"): the robot walks for
+1 s, then the person applies one feedback intent (pull back / push forward / twist left / right)
+for 4 s through the handle spring-damper. Per episode:
+  force            mean |F| at the handle while the feedback acts (N): what the person feels; a
+                   robot that follows the hand's intended motion drives it to zero
+  along_command    pull/push: mean over the feedback of (v - v_onset) . u, u the unit intended
+                   velocity change (m/s; > 0 = it slowed down / sped up as asked)
+                   twist: mean over the feedback of the heading change since the onset, signed so
+                   that > 0 = it turned the way it was pulled (rad)
+  followed         along_command > 0 (moved in the commanded direction)
+Random-push episodes (600 steps, pushes as in training): the imitation return and the fall rate,
+which the follow behaviour must not cost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .env import EnvConfig, GuideDogEnv
+from .env.perturbations import TWIST_LEFT, TWIST_RIGHT
+from .evaluation import eval_env_config, summarize
+
+
+def follow_env_config(cfg: EnvConfig, steps: int = 165) -> EnvConfig:
+    """cfg with one 4 s reactive feedback interval after 1 s of walking, no pushes, no DR."""
+    cfg = eval_env_config(cfg, steps, "feedback", dr=False)
+    return dataclasses.replace(cfg, perturb=dataclasses.replace(
+        cfg.perturb, feedback_model="reactive", feedback_off_s=(1.0, 1.0), feedback_on_s=(4.0, 4.0)))
+
+
+def _wrap(a):
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
+    """jitted run(key) -> dict of (episodes,) arrays (see module doc)."""
+
+    def run(key):
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+        carry = controller.init(episodes)
+        z = jnp.zeros(episodes)
+        acc0 = dict(alive=jnp.ones(episodes, bool), n=z, force=z, along=z, intent=jnp.zeros(episodes, jnp.int32),
+                    length=z, ret=z)
+
+        def body(c, k):
+            state, carry, acc = c
+            fb = state.info["env"].perturb.feedback
+            active = fb.interval.active & acc["alive"]
+            a = controller.act(carry, state, k)
+            nxt = jax.vmap(env.step)(state, a)
+            carry, nxt = controller.observe(carry, nxt)
+            # along-command motion, from the state the step ends in (before any auto-reset: the
+            # episode's own values; ended episodes stop accumulating)
+            v = nxt.pipeline_state.qvel[:, 0:2]
+            yaw = jax.vmap(lambda q: jnp.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2)))(
+                nxt.pipeline_state.qpos[:, 3:7])
+            dv_cmd = fb.hand_vel - fb.ref_velocity
+            u = dv_cmd / jnp.maximum(jnp.linalg.norm(dv_cmd, axis=-1, keepdims=True), 1e-6)
+            lin = jnp.sum((v - fb.ref_velocity) * u, -1)
+            twist = (fb.intent == TWIST_LEFT) | (fb.intent == TWIST_RIGHT)
+            sign = jnp.where(fb.intent == TWIST_LEFT, 1.0, -1.0)
+            ang = sign * _wrap(yaw - fb.ref_yaw)
+            along = jnp.where(twist, ang, lin)
+            ok = active & (nxt.done == 0)  # the auto-reset state is another episode's
+            f = ok.astype(jnp.float32)
+            alive = acc["alive"]
+            new = dict(
+                n=acc["n"] + f, force=acc["force"] + f * nxt.metrics["handle_force"], along=acc["along"] + f * along,
+                intent=jnp.where(ok, fb.intent, acc["intent"]),
+                length=acc["length"] + alive, ret=acc["ret"] + alive * nxt.reward,
+                alive=alive & (nxt.done == 0),
+            )
+            return (nxt, carry, new), None
+
+        (_, _, acc), _ = jax.lax.scan(body, (state, carry, acc0), jax.random.split(k_act, steps))
+        n = jnp.maximum(acc["n"], 1.0)
+        return dict(force=acc["force"] / n, along_command=acc["along"] / n, followed=(acc["along"] > 0) & (acc["n"] > 0),
+                    feedback_steps=acc["n"], intent=acc["intent"], episode_length=acc["length"], episode_return=acc["ret"])
+
+    return jax.jit(run)
+
+
+def follow_summary(per: dict) -> dict:
+    per = {k: np.asarray(v) for k, v in per.items()}
+    has = per["feedback_steps"] > 0
+    out = {"episodes": int(len(has)), "episodes_with_feedback": int(has.sum())}
+    for k in ("force", "along_command"):
+        v = per[k][has]
+        out[k] = {"mean": float(v.mean()) if len(v) else float("nan"), "std": float(v.std()) if len(v) else float("nan")}
+    out["followed_rate"] = float(per["followed"][has].mean()) if has.any() else float("nan")
+    names = ("pull_back", "push_forward", "twist_left", "twist_right")
+    for i, name in enumerate(names):
+        m = has & (per["intent"] == i)
+        out[f"{name}_along"] = float(per["along_command"][m].mean()) if m.any() else float("nan")
+        out[f"{name}_force"] = float(per["force"][m].mean()) if m.any() else float("nan")
+        out[f"{name}_episodes"] = int(m.sum())
+    out["fell_rate"] = float((per["episode_length"] < per["episode_length"].max()).mean())
+    return out
+
+
+def evaluate_controller(env_cfg: EnvConfig, make_controller, episodes: int = 100, follow_steps: int = 165,
+                        push_steps: int = 600, seed: int = 0) -> dict:
+    """Both evaluations for one controller. make_controller(env) -> controller."""
+    env_f = GuideDogEnv(follow_env_config(env_cfg, follow_steps), num_envs=episodes)
+    follow = follow_summary(jax.device_get(make_follow_eval(env_f, make_controller(env_f), episodes, follow_steps)(
+        jax.random.PRNGKey(seed))))
+    push_cfg = eval_env_config(env_cfg, push_steps, "random", dr=False)
+    env_p = GuideDogEnv(push_cfg, num_envs=episodes)
+    ctrl = make_controller(env_p)
+    run = make_follow_eval(env_p, ctrl, episodes, push_steps)  # no feedback: returns/lengths only
+    per = jax.device_get(run(jax.random.PRNGKey(seed + 1)))
+    push = summarize({"episode_return": per["episode_return"], "episode_length": per["episode_length"]})
+    push["fell_rate"] = float((np.asarray(per["episode_length"]) < push_steps).mean())
+    return {"follow": follow, "random_push": push}
+
+
+def finite(tree):
+    """NaN/inf -> None, so the result is valid JSON."""
+    if isinstance(tree, dict):
+        return {k: finite(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [finite(v) for v in tree]
+    if isinstance(tree, float) and not np.isfinite(tree):
+        return None
+    return tree

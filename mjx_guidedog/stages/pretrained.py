@@ -1,0 +1,95 @@
+"""Loading a pre-trained run for the fine-tuning stages, and widening its inputs.
+
+`load(path)` accepts a pretrain run directory (its `agent.msgpack`: actor, critics, targets and
+normaliser, plus `config.json`) or any policy bundle (`policy.msgpack` ...: actor and normaliser
+only; then the critics start fresh). `widen(...)` adds observation inputs (e.g. the classifier
+output) to the actor, the critics and the normaliser with ZERO weights, so the widened networks
+compute exactly what the pre-trained ones did until training moves them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from .. import checkpoint as ckpt
+from .. import config as config_lib
+from .. import policy as policy_lib
+from ..agents import normalizer as nz
+from ..agents.redq import REDQ, REDQConfig, REDQState
+from ..errors import GuidedogInputError
+
+
+@dataclasses.dataclass
+class Pretrained:
+    actor: dict
+    norm: nz.NormState
+    agent: REDQState | None  # None when only a policy bundle was given
+    redq_cfg: REDQConfig | None
+    env_cfg: object  # EnvConfig the policy was trained with
+    obs_dim: int
+    source: str
+
+
+def load(path: str | Path) -> Pretrained:
+    path = Path(path)
+    if not str(path):
+        raise GuidedogInputError("--init", "give the pre-trained run directory or policy file")
+    agent_file = path / "agent.msgpack" if path.is_dir() else None
+    pol = policy_lib.load(path)  # validates the bundle, names the file on errors
+    norm = pol.normalizer
+    if agent_file is not None and agent_file.is_file() and (path / "config.json").is_file():
+        from .pretrain import PretrainConfig
+
+        pre = config_lib.from_dict(PretrainConfig, json.loads((path / "config.json").read_text()), str(path / "config.json"))
+        agent = REDQ(pre.redq, pol.obs_dim, pol.action_dim)
+        template = {"agent": agent.init(jax.random.PRNGKey(0)), "norm": nz.init(pol.obs_dim)}
+        tree, _ = ckpt.load_tree(agent_file, template)
+        return Pretrained(tree["agent"].actor, tree["norm"], tree["agent"], pre.redq, pol.env_config, pol.obs_dim, str(path))
+    return Pretrained(pol.params, norm, None, None, pol.env_config, pol.obs_dim, str(path))
+
+
+def _pad_rows(kernel, at: int, extra: int):
+    """Insert `extra` zero rows at row `at` of a (..., in, out) kernel."""
+    pad = jnp.zeros(kernel.shape[:-2] + (extra, kernel.shape[-1]), kernel.dtype)
+    return jnp.concatenate([kernel[..., :at, :], pad, kernel[..., at:, :]], axis=-2)
+
+
+def _widen_first(params, old_in: int, extra: int):
+    p = jax.tree_util.tree_map(lambda x: x, params)  # shallow structural copy
+    mlp = dict(p["params"]["mlp"])
+    first = dict(mlp["dense_0"])
+    first["kernel"] = _pad_rows(first["kernel"], old_in, extra)
+    mlp["dense_0"] = first
+    return {"params": {**p["params"], "mlp": mlp}}
+
+
+def widen(pre: Pretrained, new_obs_dim: int, agent: REDQ, key) -> tuple[REDQState, nz.NormState]:
+    """A REDQState for `agent` (new obs size) starting from the pre-trained networks; fresh
+    optimiser states (a new learning rate) and, without pre-trained critics, fresh critics."""
+    extra = new_obs_dim - pre.obs_dim
+    if extra < 0:
+        raise GuidedogInputError(pre.source, f"the policy reads {pre.obs_dim} observations, more than the env's {new_obs_dim}")
+    fresh = agent.init(key)
+    actor = _widen_first(pre.actor, pre.obs_dim, extra)
+    if jax.tree_util.tree_structure(actor) != jax.tree_util.tree_structure(fresh.actor) or any(
+            a.shape != b.shape for a, b in zip(jax.tree_util.tree_leaves(actor), jax.tree_util.tree_leaves(fresh.actor))):
+        raise GuidedogInputError(pre.source, "the pre-trained actor's layer sizes differ from redq.actor_hidden")
+    if pre.agent is not None:
+        critic = _widen_first(pre.agent.critic, pre.obs_dim, extra)  # critic input = [obs, action]
+        critic_t = _widen_first(pre.agent.critic_target, pre.obs_dim, extra)
+        if any(a.shape != b.shape for a, b in zip(jax.tree_util.tree_leaves(critic), jax.tree_util.tree_leaves(fresh.critic))):
+            raise GuidedogInputError(pre.source, "the pre-trained critics' sizes differ from redq.critic_hidden/num_critics")
+        log_alpha = pre.agent.log_alpha
+    else:
+        critic, critic_t, log_alpha = fresh.critic, fresh.critic_target, fresh.log_alpha
+    st = REDQState(actor=actor, actor_target=actor, critic=critic, critic_target=critic_t,
+                   actor_opt=agent.actor_tx.init(actor), critic_opt=agent.critic_tx.init(critic),
+                   log_alpha=log_alpha, alpha_opt=agent.alpha_tx.init(log_alpha))
+    norm = nz.NormState(mean=jnp.concatenate([pre.norm.mean, jnp.zeros(extra)]),
+                        var=jnp.concatenate([pre.norm.var, jnp.ones(extra)]), count=pre.norm.count)
+    return st, norm

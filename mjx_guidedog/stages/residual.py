@@ -1,0 +1,382 @@
+"""Residual fine-tuning (PAPER Fig. 5): a separate policy on top of the frozen pre-trained one.
+
+    python -m mjx_guidedog.train --stage residual --init runs/pretrain-random-s0 [--classifier C.msgpack]
+
+The pre-trained actor is FROZEN (it is a constant of the jitted step, never an optimiser
+argument). Per control step:
+    a_base, f = base actor (tanh mean, last hidden layer) of the 160-D observation
+    p         = the LSTM classifier's streaming P(human force) over the joint torques
+    delta     = residual actor([a_base, f, p])                      (REDQ, tanh-Gaussian)
+    action    = clip(a_base + residual_scale * p * delta, -1, 1)    (gated by p: a push, p ~ 0,
+                                                                     leaves the base policy alone)
+Reward: the fine-tune terms of the paper (r_f torque, r_h torso height, weights 0.05 / 0.01 with
+the imitation terms at 0.45 / 0.04 / 0.2 / 0.15 / 0.1) plus a follow term r_follow =
+exp(-(|F_handle| / follow_scale_n)^2) (weight w_follow): the person's force at the handle, which
+the reactive feedback model makes vanish exactly when the robot moves as the person intends (the
+paper's r_f only sees the force through the joint torques, and rewards resisting it as much as
+yielding). Training runs under reactive feedback forces and random pushes.
+
+ONE jitted step per iteration updates both parameter sets: it scans the env steps (collecting the
+residual's transitions and, per env, a ring of the last `window` torques and labels), inserts the
+labelled windows (label 1 when a human force acted for the last `label_steps` steps, 0 when none
+did; mixed or too-young windows get weight 0) into a window ring, then runs the residual's REDQ
+update scan and `classifier_updates_per_iter` Adam steps of the classifier's weighted
+cross-entropy on windows from the same rollouts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import checkpoint as ckpt
+from .. import config as config_lib
+from .. import follow_eval
+from ..agents import classifier as clf
+from ..agents import normalizer as nz
+from ..agents import replay
+from ..agents.redq import REDQ, REDQConfig, REDQState
+from ..controllers import ClassifierHook, PolicyController, ResidualController, compose, residual_observation
+from ..env import BatchedEnv, EnvConfig, EpisodeConfig, GuideDogEnv, PerturbConfig, RandomizationConfig, RewardConfig
+from ..env.guidedog import BASE_OBS_DIM
+from ..errors import GuidedogInputError
+from ..evaluation import eval_env_config, summarize
+from . import backend_is_accelerator, pretrained
+from .offpolicy import LoopConfig, train
+
+
+@dataclasses.dataclass(frozen=True)
+class ResidualConfig:
+    seed: int = 0
+    init: str = ""  # the frozen pre-trained run / policy (required)
+    classifier: str = ""  # a classifier.msgpack to start from; "" = a fresh LSTM
+    residual_scale: float = 0.3  # largest correction, normalised action units
+    gate_by_classifier: bool = True
+    classifier_window: int = 32  # control steps (a fresh classifier; a loaded one keeps its own)
+    classifier_hidden: int = 64
+    classifier_lr: float = 1e-3
+    classifier_updates_per_iter: int = 4
+    classifier_batch: int = 256
+    window_capacity: int = 16_384  # labelled windows kept (a multiple of num_envs)
+    label_steps: int = 8
+    follow_episodes: int = 100
+    env: EnvConfig = EnvConfig()
+    redq: REDQConfig = REDQConfig()
+    train: LoopConfig = LoopConfig()
+
+    def validate(self):
+        if self.env.perturb.mode not in ("feedback", "feedback+random"):
+            return "residual trains under feedback forces: env.perturb.mode = feedback or feedback+random"
+        if self.env.obs.classifier_input or self.env.obs.command_input:
+            return "residual: the base policy reads the 160-D pre-training observation (env.obs extras off)"
+        if self.train.critic_updates_per_iter % self.redq.critic_updates_per_actor_update:
+            return "train.critic_updates_per_iter must be a multiple of redq.critic_updates_per_actor_update"
+        if self.window_capacity % self.train.num_envs:
+            return "window_capacity must be a multiple of train.num_envs"
+        if not 1 <= self.label_steps <= self.classifier_window:
+            return "label_steps must be in [1, classifier_window]"
+        return None
+
+
+RESIDUAL_REWARD = RewardConfig(w_pose=0.45, w_joint_vel=0.04, w_end_effector=0.2, w_root_pose=0.15, w_root_vel=0.1,
+                               w_force=0.05, w_height=0.01, w_follow=0.3)
+
+
+def residual_env(dr: bool = True) -> EnvConfig:
+    return EnvConfig(reward=RESIDUAL_REWARD, episode=EpisodeConfig(max_steps=600),
+                     perturb=PerturbConfig(mode="feedback+random", feedback_model="reactive"),
+                     dr=RandomizationConfig(enabled=dr))
+
+
+PRESETS = {
+    "cpu": ResidualConfig(env=residual_env(), redq=REDQConfig(critic_hidden=(256, 256), actor_hidden=(256, 256), batch_size=256,
+                                                              critic_updates_per_actor_update=4),
+                          train=LoopConfig(total_env_steps=100_000, num_envs=32, steps_per_iter=16, critic_updates_per_iter=8,
+                                           initial_random_steps=5_000, replay_capacity=100_000, log_every=5, eval_every=0,
+                                           checkpoint_every=50), window_capacity=8192, follow_episodes=32),
+    "gpu": ResidualConfig(env=residual_env(), redq=REDQConfig(critic_hidden=(256, 256), actor_hidden=(256, 256), batch_size=4096,
+                                                              critic_updates_per_actor_update=4),
+                          train=LoopConfig(total_env_steps=30_000_000, num_envs=2048, steps_per_iter=8, critic_updates_per_iter=32,
+                                           initial_random_steps=200_000, replay_capacity=2_000_000, log_every=10, eval_every=0,
+                                           checkpoint_every=200), window_capacity=131_072, classifier_batch=1024),
+    "smoke": ResidualConfig(env=residual_env(dr=False), redq=REDQConfig(num_critics=3, critic_hidden=(32, 32), actor_hidden=(32, 32),
+                                                                        batch_size=32, critic_updates_per_actor_update=2),
+                            train=LoopConfig(total_env_steps=256, num_envs=4, steps_per_iter=8, critic_updates_per_iter=2,
+                                             initial_random_steps=32, replay_capacity=512, log_every=2, eval_every=0,
+                                             eval_episodes=2, eval_steps=20, checkpoint_every=4),
+                            classifier_window=8, label_steps=4, classifier_hidden=8, classifier_batch=16,
+                            classifier_updates_per_iter=2, window_capacity=64, follow_episodes=0),
+}
+
+
+@flax.struct.dataclass
+class Windows:
+    x: jax.Array  # (C, T, F) raw classifier features
+    label: jax.Array  # (C,) float 0/1
+    weight: jax.Array  # (C,) 1 = a usable window
+    ptr: jax.Array  # () int32
+
+
+@flax.struct.dataclass
+class ResidualState:
+    agent: REDQState  # the residual actor and its critics
+    norm: nz.NormState  # running normaliser of the residual observation
+    cls: clf.TrainState  # the classifier, trained in the same step
+    env: object
+    buffer: replay.Buffer
+    windows: Windows
+    feat_ring: jax.Array  # (E, T, F) the last T steps' classifier features, oldest first
+    label_ring: jax.Array  # (E, T) their labels
+    age: jax.Array  # (E,) control steps since the env's episode began
+    cls_carry: clf.StreamCarry
+    key: jax.Array
+    env_steps: jax.Array
+    updates: jax.Array
+
+
+class ResidualTrainer:
+    """Same interface as OffPolicyTrainer for stages/offpolicy.train."""
+
+    def __init__(self, cfg: ResidualConfig, pre: pretrained.Pretrained, cls_init: tuple | None):
+        self.cfg, self.loop, self.env_cfg, self.redq_cfg = cfg, cfg.train, cfg.env, cfg.redq
+        l = cfg.train
+        if pre.obs_dim != BASE_OBS_DIM:
+            raise GuidedogInputError(pre.source, f"the base policy must read the {BASE_OBS_DIM}-D pre-training observation")
+        self.pre = pre
+        self.env = GuideDogEnv(cfg.env, num_envs=l.num_envs)
+        self.batched = BatchedEnv(self.env, l.num_envs)
+        self.base_actor, self.base_norm = pre.actor, pre.norm
+        feat_dim = nets_hidden_last(pre.actor)
+        self.res_obs_dim = 12 + feat_dim + 1
+        self.act_dim = 12
+        self.agent = REDQ(cfg.redq, self.res_obs_dim, self.act_dim)
+        self.cls_params0, meta = cls_init if cls_init else (None, {})
+        self.window = int(meta.get("window") or cfg.classifier_window)
+        self.features = tuple(meta.get("features", ("torque",)))
+        self.feat_dim = sum(clf.FEATURE_DIMS[f] for f in self.features)
+        self.num_actor_updates = l.critic_updates_per_iter // cfg.redq.critic_updates_per_actor_update
+        self.sample_reuse = l.critic_updates_per_iter * cfg.redq.batch_size / l.insert_size
+        self.collect_random = jax.jit(lambda ts: self._iterate(ts, random=True, learn=False), donate_argnums=0)
+        self.iterate = jax.jit(lambda ts: self._iterate(ts, random=False, learn=True), donate_argnums=0)
+
+    # ------------------------------------------------------------------------------ state
+    def init(self, key) -> ResidualState:
+        l, c = self.loop, self.cfg
+        k_a, k_c, k_e, k_r = jax.random.split(key, 4)
+        if self.cls_params0 is not None:
+            tx = clf.make_optimizer(c.classifier_lr)
+            cls = clf.TrainState(step=jnp.asarray(0, jnp.int32), params=self.cls_params0,
+                                 opt_state=tx.init(self.cls_params0), tx=tx)
+        else:  # fresh LSTM; features normalised by the settled stance torques and ~5 N m
+            mean = np.zeros(self.feat_dim, np.float32)
+            mean[:12] = self.env.init_torque
+            cls = clf.init(k_c, self.feat_dim, c.classifier_hidden, mean=mean, std=np.full(self.feat_dim, 5.0, np.float32),
+                           lr=c.classifier_lr)
+        E, T = l.num_envs, self.window
+        ts = ResidualState(
+            agent=self.agent.init(k_a), norm=nz.init(self.res_obs_dim), cls=cls, env=self.batched.reset(k_e),
+            buffer=replay.init(l.capacity, l.insert_size, self.res_obs_dim, self.act_dim),
+            windows=Windows(x=jnp.zeros((c.window_capacity, T, self.feat_dim)), label=jnp.zeros(c.window_capacity),
+                            weight=jnp.zeros(c.window_capacity), ptr=jnp.zeros((), jnp.int32)),
+            feat_ring=jnp.zeros((E, T, self.feat_dim)), label_ring=jnp.zeros((E, T)), age=jnp.zeros(E, jnp.int32),
+            cls_carry=clf.stream_init(cls.params, window=T, batch_shape=(E,)), key=k_r,
+            env_steps=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32))
+        return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), ts)
+
+    # -------------------------------------------------------------------------- iteration
+    def _iterate(self, ts: ResidualState, random: bool, learn: bool):
+        env, agent, l, c = self.env, self.agent, self.loop, self.cfg
+        key, k_collect, k_update, k_cls = jax.random.split(ts.key, 4)
+        cls_params = ts.cls.params
+
+        def env_step(carry, k):
+            state, cls_carry, fring, lring, age = carry
+            prob = state.info["env"].classifier
+            res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob)
+            if random:
+                delta = jax.random.uniform(k, (l.num_envs, 12), minval=-1.0, maxval=1.0)
+            else:
+                delta = agent.explore(ts.agent.actor, nz.normalize(ts.norm, res_obs), k)
+            a = compose(a_base, delta, prob, c.residual_scale, c.gate_by_classifier)
+            nxt = jax.vmap(env.step)(state, a)
+            cls_carry, p_next = clf.env_stream_step(cls_params, cls_carry, env, nxt, self.features)
+            nxt = clf.write_classifier(env, nxt, p_next)
+            done = nxt.done > 0
+            p_for_next = jnp.where(done, prob, p_next)  # an ended episode's next obs: its last p
+            next_res, _ = residual_observation(self.base_actor, self.base_norm, nxt.info["last_obs"], p_for_next)
+            failure = nxt.done * (1.0 - nxt.info["truncation"])
+            tr = replay.Transition(obs=res_obs, action=delta, reward=nxt.reward, next_obs=next_res, discount=1.0 - failure)
+            feat = clf.step_features(env, nxt, self.features)
+            fring = jnp.concatenate([fring[:, 1:], feat[:, None]], 1)
+            lring = jnp.concatenate([lring[:, 1:], nxt.metrics["label"][:, None]], 1)
+            age = jnp.where(done, 0, age + 1)
+            lab = nxt.metrics["label"]
+            m = {"reward": nxt.reward, "done": nxt.done, "fell": nxt.metrics["fell"],
+                 "ep_return_sum": nxt.metrics["episode_return"], "ep_length_sum": nxt.metrics["episode_length"],
+                 "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"],
+                 "handle_force": nxt.metrics["handle_force"], "residual": jnp.mean(jnp.abs(a - a_base), -1),
+                 "p_human_sum": p_next * lab, "p_other_sum": p_next * (1 - lab), "human_steps": lab}
+            return (nxt, cls_carry, fring, lring, age), (tr, m)
+
+        carry0 = (ts.env, ts.cls_carry, ts.feat_ring, ts.label_ring, ts.age)
+        (env_state, cls_carry, fring, lring, age), (trs, ms) = jax.lax.scan(
+            env_step, carry0, jax.random.split(k_collect, l.steps_per_iter))
+        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), trs)
+        norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze))
+        buffer = replay.insert(ts.buffer, flat)
+        # labelled windows from the same rollouts (the last T steps of every env)
+        last = lring[:, -c.label_steps:]
+        human, none = jnp.all(last > 0.5, -1), jnp.all(last < 0.5, -1)
+        weight = ((age >= self.window) & (human | none)).astype(jnp.float32)
+        W, E = c.window_capacity, l.num_envs
+        win = Windows(x=jax.lax.dynamic_update_slice_in_dim(ts.windows.x, fring, ts.windows.ptr, 0),
+                      label=jax.lax.dynamic_update_slice_in_dim(ts.windows.label, human.astype(jnp.float32), ts.windows.ptr, 0),
+                      weight=jax.lax.dynamic_update_slice_in_dim(ts.windows.weight, weight, ts.windows.ptr, 0),
+                      ptr=(ts.windows.ptr + E) % W)
+        s = lambda k: jnp.sum(ms[k])
+        metrics = {"reward": jnp.mean(ms["reward"]), "episodes": s("done"), "falls": s("fell"),
+                   "ep_return_sum": s("ep_return_sum"), "ep_length_sum": s("ep_length_sum"),
+                   "forward_speed": jnp.mean(ms["forward_speed"]), "unstable": s("unstable"),
+                   "handle_force": jnp.mean(ms["handle_force"]), "residual_size": jnp.mean(ms["residual"]),
+                   "p_when_human": s("p_human_sum") / jnp.maximum(s("human_steps"), 1.0),
+                   "p_when_not": s("p_other_sum") / jnp.maximum(ms["human_steps"].size - s("human_steps"), 1.0),
+                   "window_usable": jnp.mean(weight)}
+        agent_state, cls_state, updates = ts.agent, ts.cls, ts.updates
+        if learn:
+            def sample(k):
+                b = replay.sample(buffer, k, self.redq_cfg.batch_size)
+                return b._replace(obs=nz.normalize(norm, b.obs), next_obs=nz.normalize(norm, b.next_obs))
+
+            agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates)
+            metrics.update(um)
+            updates = updates + l.critic_updates_per_iter
+            cls_state, cm = classifier_updates(cls_state, win, k_cls, c.classifier_updates_per_iter, c.classifier_batch)
+            metrics.update(cm)
+        ts = ResidualState(agent=agent_state, norm=norm, cls=cls_state, env=env_state, buffer=buffer, windows=win,
+                           feat_ring=fring, label_ring=lring, age=age, cls_carry=cls_carry, key=key,
+                           env_steps=ts.env_steps + l.insert_size, updates=updates)
+        return ts, metrics
+
+    # ------------------------------------------------------------------------- evaluation
+    def controller(self, ts: ResidualState, env, use_residual: bool = True) -> ResidualController:
+        hook = ClassifierHook(ts.cls.params, self.window, self.features)
+        return ResidualController(env, self.base_actor, self.base_norm, self.agent.actor_net, ts.agent.actor, ts.norm, hook,
+                                  self.cfg.residual_scale, self.cfg.gate_by_classifier, use_residual)
+
+    def evaluate(self, ts: ResidualState, key) -> dict:
+        """Imitation evaluation of base + residual under the training perturbation."""
+        l = self.loop
+        env = GuideDogEnv(eval_env_config(self.env_cfg, l.eval_steps), num_envs=l.eval_episodes)
+        run = follow_eval.make_follow_eval(env, self.controller(ts, env), l.eval_episodes, l.eval_steps)
+        per = jax.device_get(run(key))
+        out = summarize({"episode_return": per["episode_return"], "episode_length": per["episode_length"],
+                         "fell": (np.asarray(per["episode_length"]) < l.eval_steps).astype(np.float32),
+                         "forward_speed": np.zeros(l.eval_episodes)})
+        out["walking_rate"] = float("nan")
+        return out
+
+    def evaluate_random(self, key) -> dict:
+        """The frozen base policy alone (zero correction) under the training perturbation."""
+        ts = self.init(jax.random.fold_in(key, 1))
+        l = self.loop
+        env = GuideDogEnv(eval_env_config(self.env_cfg, l.eval_steps), num_envs=l.eval_episodes)
+        per = jax.device_get(follow_eval.make_follow_eval(env, self.controller(ts, env, use_residual=False),
+                                                          l.eval_episodes, l.eval_steps)(key))
+        return summarize({"episode_return": per["episode_return"], "episode_length": per["episode_length"]})
+
+    # ------------------------------------------------------------------------ what is saved
+    def checkpoint_extras(self, ts: ResidualState) -> dict:
+        return {"residual_actor": ts.agent.actor, "classifier": ts.cls.params}
+
+    def save_final(self, ts: ResidualState, run_dir: Path, meta: dict) -> None:
+        ckpt.save_tree(run_dir / "residual.msgpack", {"actor": ts.agent.actor, "norm": ts.norm}, meta)
+        clf.save_classifier(run_dir / "classifier.msgpack", ts.cls.params,
+                            {"window": self.window, "features": list(self.features), "label_steps": self.cfg.label_steps,
+                             "source": "residual stage (trained jointly)"})
+
+
+def nets_hidden_last(actor_params) -> int:
+    from ..agents import networks as nets
+
+    return int(nets.dense_layers(actor_params)[-1][0].shape[0])
+
+
+def classifier_updates(cls: clf.TrainState, win: Windows, key, n: int, batch: int):
+    """n Adam steps of the weighted cross-entropy on uniformly drawn windows (weight 0 = unusable)."""
+    import optax
+
+    C = win.label.shape[0]
+
+    def loss_fn(params, x, y, w):
+        logits = clf.classifier_logits(params, x)
+        l = optax.sigmoid_binary_cross_entropy(logits, y)
+        acc = jnp.sum(w * ((logits > 0) == (y > 0.5))) / jnp.maximum(jnp.sum(w), 1.0)
+        return jnp.sum(w * l) / jnp.maximum(jnp.sum(w), 1.0), acc
+
+    def body(cls, k):
+        idx = jax.random.randint(k, (batch,), 0, C)
+        (loss, acc), g = jax.value_and_grad(loss_fn, has_aux=True)(cls.params, win.x[idx], win.label[idx], win.weight[idx])
+        upd, opt = cls.tx.update(g, cls.opt_state, cls.params)
+        return cls.replace(step=cls.step + 1, params=optax.apply_updates(cls.params, upd), opt_state=opt), (loss, acc)
+
+    cls, (loss, acc) = jax.lax.scan(body, cls, jax.random.split(key, n))
+    return cls, {"classifier_loss": jnp.mean(loss), "classifier_accuracy": jnp.mean(acc)}
+
+
+def default_preset() -> str:
+    return "gpu" if backend_is_accelerator() else "cpu"
+
+
+def apply_cli(cfg, args):
+    from .finetune import apply_cli as ft_apply
+
+    return ft_apply(cfg, args)
+
+
+def default_run_name(cfg) -> str:
+    return f"residual-s{cfg.seed}"
+
+
+def check_inputs(cfg) -> None:
+    pretrained.load(cfg.init)
+    if cfg.classifier:
+        clf.load_classifier(cfg.classifier)
+
+
+def run(cfg: ResidualConfig, run_dir: Path) -> int:
+    pre = pretrained.load(cfg.init)
+    cls_init = clf.load_classifier(cfg.classifier) if cfg.classifier else None
+    trainer = ResidualTrainer(cfg, pre, cls_init)
+    meta = {"stage": "residual", "config": config_lib.to_dict(cfg), "base": pre.source}
+    rc = train(trainer, run_dir, cfg.seed, meta, init_state=trainer.init, desc="residual")
+    if rc == 0 and cfg.follow_episodes > 0:
+        write_follow_report(cfg, run_dir, trainer)
+    return rc
+
+
+def write_follow_report(cfg: ResidualConfig, run_dir: Path, trainer: ResidualTrainer) -> dict:
+    """The follow + push evaluation of base + residual next to the base policy alone."""
+    from .. import policy as policy_lib
+
+    template = {"actor": trainer.agent.init(jax.random.PRNGKey(0)).actor, "norm": nz.init(trainer.res_obs_dim)}
+    tree, _ = ckpt.load_tree(run_dir / "residual.msgpack", template)
+    cls_params, _ = clf.load_classifier(run_dir / "classifier.msgpack")
+    base = policy_lib.load(cfg.init)
+
+    def residual_ctrl(env):
+        hook = ClassifierHook(cls_params, trainer.window, trainer.features)
+        return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
+                                  tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier)
+
+    res = {"pretrained": follow_eval.evaluate_controller(cfg.env, lambda env: PolicyController(env, base),
+                                                         cfg.follow_episodes, seed=cfg.seed),
+           "residual": follow_eval.evaluate_controller(cfg.env, residual_ctrl, cfg.follow_episodes, seed=cfg.seed),
+           "device": jax.devices()[0].device_kind}
+    (run_dir / "follow_eval.json").write_text(json.dumps(follow_eval.finite(res), indent=2))
+    return res

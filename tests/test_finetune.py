@@ -1,0 +1,140 @@
+"""Fine-tuning stages: widening a pre-trained policy, the residual's shared jitted step (both
+parameter sets move, the base does not), the follow evaluation, CLI smoke runs of both stages."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_guidedog import checkpoint, config as config_lib
+from mjx_guidedog.agents import networks as nets
+from mjx_guidedog.agents import normalizer as nz
+from mjx_guidedog.agents.redq import REDQ, REDQConfig
+from mjx_guidedog.env import EnvConfig
+
+CACHE = Path(tempfile.gettempdir()) / "mjx_guidedog_test_jax_cache"
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(CACHE),
+       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "PYTHONUNBUFFERED": "1"}
+
+
+@pytest.fixture(scope="module")
+def base_policy(tmp_path_factory):
+    """A small pre-trained-format policy bundle (fresh actor, hidden 32 x 32, 160-D obs)."""
+    actor = nets.Actor((32, 32), 12)
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros((1, 160)))
+    norm = {"mean": np.zeros(160, np.float32), "var": np.ones(160, np.float32), "count": np.float32(1e5)}
+    meta = {"stage": "pretrain", "obs_dim": 160, "action_dim": 12, "actor_hidden": [32, 32],
+            "env": config_lib.to_dict(EnvConfig())}
+    path = tmp_path_factory.mktemp("base") / "policy.msgpack"
+    checkpoint.save_policy(path, params, norm, meta)
+    return path
+
+
+def test_widened_policy_acts_like_the_pretrained_one(base_policy):
+    from mjx_guidedog.stages import pretrained
+
+    pre = pretrained.load(base_policy)
+    agent = REDQ(REDQConfig(actor_hidden=(32, 32), critic_hidden=(32, 32), num_critics=3), 161, 12)
+    st, norm = pretrained.widen(pre, 161, agent, jax.random.PRNGKey(1))
+    obs = jax.random.normal(jax.random.PRNGKey(2), (5, 160))
+    a0 = nets.deterministic_action(nets.Actor((32, 32), 12), pre.actor, nz.normalize(pre.norm, obs))
+    for extra in (0.0, 0.9):  # whatever the classifier says, the widened net starts unchanged
+        a1 = agent.act(st.actor, nz.normalize(norm, jnp.concatenate([obs, jnp.full((5, 1), extra)], 1)))
+        np.testing.assert_allclose(a0, a1, atol=1e-6)
+    with pytest.raises(Exception, match="layer sizes"):
+        pretrained.widen(pre, 161, REDQ(REDQConfig(actor_hidden=(64, 64)), 161, 12), jax.random.PRNGKey(1))
+
+
+@pytest.fixture(scope="module")
+def residual_step(base_policy):
+    from mjx_guidedog.stages import pretrained, residual
+
+    cfg = dataclasses.replace(residual.PRESETS["smoke"], init=str(base_policy))
+    trainer = residual.ResidualTrainer(cfg, pretrained.load(base_policy), None)
+    ts = trainer.init(jax.random.PRNGKey(0))
+    # usable labelled windows in the window ring, so the classifier has a loss to follow
+    W = ts.windows.label.shape[0]
+    ts = ts.replace(windows=ts.windows.replace(
+        x=jax.random.normal(jax.random.PRNGKey(3), ts.windows.x.shape) * 5.0 + trainer.env.init_torque,
+        label=(jnp.arange(W) % 2).astype(jnp.float32), weight=jnp.ones(W)))
+    before = jax.tree_util.tree_map(np.asarray, (ts.agent.actor, ts.agent.critic, ts.cls.params))
+    base_before = jax.tree_util.tree_map(np.asarray, trainer.base_actor)
+    ts2, metrics = trainer.iterate(ts)
+    return trainer, before, base_before, ts2, metrics
+
+
+def _changed(a, b):
+    return any(not np.allclose(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def test_one_jitted_step_updates_the_residual_and_the_classifier(residual_step):
+    trainer, (actor0, critic0, cls0), _, ts2, metrics = residual_step
+    assert _changed(actor0, ts2.agent.actor), "residual actor did not move"
+    assert _changed(critic0, ts2.agent.critic), "residual critics did not move"
+    assert _changed(cls0, ts2.cls.params), "classifier did not move"
+    assert int(ts2.cls.step) == trainer.cfg.classifier_updates_per_iter
+    assert np.isfinite(float(metrics["classifier_loss"])) and np.isfinite(float(metrics["critic_loss"]))
+    # the classifier's feature normaliser is frozen inside its optimiser
+    np.testing.assert_array_equal(cls0["norm"]["mean"], np.asarray(ts2.cls.params["norm"]["mean"]))
+
+
+def test_the_base_policy_stays_frozen(residual_step):
+    trainer, _, base_before, ts2, _ = residual_step
+    assert not _changed(base_before, trainer.base_actor)
+    # and it is nowhere in the trained state: no leaf of the state has the base's first kernel
+    k0 = base_before["params"]["mlp"]["dense_0"]["kernel"]
+    assert not any(np.shape(x) == k0.shape and np.allclose(x, k0) for x in jax.tree_util.tree_leaves(ts2))
+
+
+def test_gated_composition():
+    from mjx_guidedog.controllers import compose
+
+    a_base = jnp.array([[0.5] * 12])
+    delta = jnp.ones((1, 12))
+    np.testing.assert_allclose(compose(a_base, delta, jnp.array([0.0]), 0.3, True), a_base)  # a push: p = 0
+    np.testing.assert_allclose(compose(a_base, delta, jnp.array([1.0]), 0.3, True), a_base + 0.3)
+    np.testing.assert_allclose(compose(a_base, delta, jnp.array([0.0]), 0.3, False), a_base + 0.3)
+    assert float(jnp.max(compose(a_base, 10 * delta, jnp.array([1.0]), 0.3, True))) == 1.0  # clipped
+
+
+def test_follow_evaluation_measures_force_and_direction(base_policy):
+    from mjx_guidedog import follow_eval, policy
+    from mjx_guidedog.controllers import PolicyController
+    from mjx_guidedog.env import GuideDogEnv
+
+    env = GuideDogEnv(follow_eval.follow_env_config(EnvConfig(), steps=60), num_envs=4)
+    pol = policy.load(base_policy)
+    per = jax.device_get(follow_eval.make_follow_eval(env, PolicyController(env, pol), 4, 60)(jax.random.PRNGKey(0)))
+    s = follow_eval.follow_summary(per)
+    assert s["episodes"] == 4 and set(np.asarray(per["intent"]).tolist()) <= {0, 1, 2, 3}
+    have = np.asarray(per["feedback_steps"]) > 0
+    # a (random, untrained) policy does not follow: where feedback acted, the person felt a force
+    assert np.all(np.asarray(per["force"])[have] > 0)
+    assert json.loads(json.dumps(follow_eval.finite(s)))  # valid JSON
+
+
+@pytest.mark.parametrize("stage,outputs", [("finetune", ("policy.msgpack", "agent.msgpack")),
+                                           ("residual", ("residual.msgpack", "classifier.msgpack"))])
+def test_stage_smoke_run(tmp_path, base_policy, stage, outputs):
+    wd = tmp_path / stage
+    r = subprocess.run([sys.executable, "-m", "mjx_guidedog.train", "--stage", stage, "--preset", "smoke",
+                        "--init", str(base_policy), "--workdir", str(wd)], env=ENV, capture_output=True, text=True,
+                       timeout=1500)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for f in ("config.json", "metrics.jsonl", "final_eval.json", "learning_curve.png") + outputs:
+        assert (wd / f).is_file(), f
+    assert any(p.name.isdigit() for p in (wd / "checkpoints").iterdir())
+    rows = [json.loads(l) for l in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["env_steps"] == 256
+    if stage == "residual":
+        assert any("classifier_loss" in row for row in rows)
