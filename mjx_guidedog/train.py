@@ -20,6 +20,7 @@ Bad input (an unknown key, a malformed value, a foreign workdir) prints one line
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import sys
@@ -45,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--workdir", type=Path, default=None)
+    p.add_argument("--devices", type=int, default=None,
+                   help="local devices to split envs, replay buffer and minibatches over (default: all; "
+                        "pretrain/finetune; residual uses one)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--init", type=Path, default=None,
                    help="pre-trained run (finetune/residual) or policy to use (classifier)")
@@ -62,6 +66,17 @@ def resolve_config(args):
         raise GuidedogInputError("--preset", f"{preset!r} is not a preset of stage {args.stage} "
                                  f"(choose from {sorted(mod.PRESETS)})")
     cfg = mod.apply_cli(mod.PRESETS[preset], args)
+    if args.devices is not None:
+        if args.devices < 0:
+            raise GuidedogInputError("--devices", f"must be >= 0 (0 = all local devices), got {args.devices}")
+        if not hasattr(getattr(cfg, "train", None), "devices") or (args.stage == "residual" and args.devices > 1):
+            raise GuidedogInputError("--devices", f"stage {args.stage} trains on one device")
+        import jax
+
+        if args.devices > jax.local_device_count():
+            raise GuidedogInputError("--devices", f"asks for {args.devices} devices, JAX sees {jax.local_device_count()} "
+                                     f"({jax.default_backend()})")
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, devices=args.devices))
     cfg = config_lib.override(cfg, args.overrides)
     return mod, cfg
 

@@ -102,6 +102,9 @@ def test_workdir_with_another_config_is_refused(smoke_run):
     (["--preset", "huge"], "not a preset"),
     (["--steps", "-5"], "--steps"),
     (["--set", "redq.subset_size=20"], "subset_size"),
+    (["--devices", "-1"], "--devices"),
+    (["--devices", "64"], "JAX sees"),
+    (["--stage", "classifier", "--devices", "2"], "one device"),
 ])
 def test_bad_flags_give_one_line_and_exit_2(tmp_path, args, needle):
     r = _run(["--workdir", str(tmp_path / "x"), "--print-config"] + args, timeout=120)

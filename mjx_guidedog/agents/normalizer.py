@@ -26,12 +26,18 @@ def init(obs_dim: int) -> NormState:
     return NormState(mean=jnp.zeros(obs_dim), var=jnp.ones(obs_dim), count=jnp.zeros(()))
 
 
-def update(state: NormState, batch: jax.Array, freeze_after: float) -> NormState:
-    """Merge a (B, obs_dim) batch unless frozen (Chan et al. parallel variance)."""
+def update(state: NormState, batch: jax.Array, freeze_after: float, axis_name: str | None = None) -> NormState:
+    """Merge a (B, obs_dim) batch unless frozen (Chan et al. parallel variance). Inside shard_map,
+    `axis_name` merges the batches of all devices first (the same statistics everywhere)."""
     batch = batch.reshape(-1, batch.shape[-1])
     n = jnp.asarray(batch.shape[0], jnp.float32)
     b_mean = jnp.mean(batch, 0)
     b_var = jnp.var(batch, 0)
+    if axis_name is not None:
+        tot_n = jax.lax.psum(n, axis_name)
+        g_mean = jax.lax.psum(b_mean * n, axis_name) / tot_n
+        b_var = jax.lax.psum((b_var + (b_mean - g_mean) ** 2) * n, axis_name) / tot_n
+        n, b_mean = tot_n, g_mean
     tot = state.count + n
     delta = b_mean - state.mean
     mean = state.mean + delta * n / tot

@@ -74,8 +74,12 @@ class REDQState:
 class REDQ:
     """Static parts (networks, optimisers, sizes) + pure functions of REDQState."""
 
-    def __init__(self, cfg: REDQConfig, obs_dim: int, action_dim: int):
+    def __init__(self, cfg: REDQConfig, obs_dim: int, action_dim: int, axis_name: str | None = None):
+        """axis_name: inside shard_map over a device mesh, the mesh axis whose devices each hold a
+        slice of the minibatch; gradients (and logged losses) are averaged over it, so every
+        device applies the same update to its replicated parameters (data parallelism)."""
         self.cfg = cfg
+        self.axis_name = axis_name
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor_net = nets.Actor(tuple(cfg.actor_hidden), action_dim)
         self.critic_net = nets.Critic(tuple(cfg.critic_hidden))
@@ -99,6 +103,17 @@ class REDQ:
     def act(self, actor_params, obs_norm):
         """Deterministic action tanh(mean) (evaluation and deployment)."""
         return nets.deterministic_action(self.actor_net, actor_params, obs_norm)
+
+    def _mean(self, tree):
+        """Average over the data-parallel devices (identity on one device)."""
+        if self.axis_name is None:
+            return tree
+        return jax.lax.pmean(tree, self.axis_name)
+
+    def explore_per_env(self, actor_params, obs_norm, keys):
+        """explore with one key per row (B, 2): the noise of an env depends on its own key only,
+        whichever device holds it (sharded and single-device runs draw the same actions)."""
+        return jax.vmap(lambda o, k: self.explore(actor_params, o[None], k)[0])(obs_norm, keys)
 
     def explore(self, actor_params, obs_norm, key):
         if self.cfg.variant == "ft":
@@ -139,11 +154,12 @@ class REDQ:
     def critic_step(self, st: REDQState, batch: Transition, key) -> tuple[REDQState, dict]:
         y, _ = self.target(st, batch, key)
         (loss, q), grads = jax.value_and_grad(self.critic_loss, has_aux=True)(st.critic, batch, y)
+        grads = self._mean(grads)
         upd, opt = self.critic_tx.update(grads, st.critic_opt, st.critic)
         critic = optax.apply_updates(st.critic, upd)
         tgt = optax.incremental_update(critic, st.critic_target, self.cfg.tau)
-        metrics = {"critic_loss": loss, "q_mean": jnp.mean(q), "q_head_std": jnp.mean(jnp.std(q, 0)),
-                   "target_mean": jnp.mean(y)}
+        metrics = self._mean({"critic_loss": loss, "q_mean": jnp.mean(q), "q_head_std": jnp.mean(jnp.std(q, 0)),
+                              "target_mean": jnp.mean(y)})
         return st.replace(critic=critic, critic_target=tgt, critic_opt=opt), metrics
 
     # ----------------------------------------------------------------------------------- actor
@@ -161,15 +177,17 @@ class REDQ:
     def actor_step(self, st: REDQState, obs, key) -> tuple[REDQState, dict]:
         (loss, logp), grads = jax.value_and_grad(self.actor_loss, has_aux=True)(
             st.actor, st.critic, st.log_alpha, obs, key)
+        grads = self._mean(grads)
         upd, opt = self.actor_tx.update(grads, st.actor_opt, st.actor)
         actor = optax.apply_updates(st.actor, upd)
         st = st.replace(actor=actor, actor_opt=opt)
-        metrics = {"actor_loss": loss, "entropy": -jnp.mean(logp)}
+        metrics = self._mean({"actor_loss": loss, "entropy": -jnp.mean(logp)})
         if self.cfg.variant == "ft":
             st = st.replace(actor_target=optax.incremental_update(actor, st.actor_target, self.cfg.tau))
         else:
             lp = jax.lax.stop_gradient(logp)
             a_loss, a_grad = jax.value_and_grad(lambda la: -jnp.mean(la * (lp + self.target_entropy)))(st.log_alpha)
+            a_loss, a_grad = self._mean((a_loss, a_grad))
             a_upd, a_opt = self.alpha_tx.update(a_grad, st.alpha_opt, st.log_alpha)
             st = st.replace(log_alpha=optax.apply_updates(st.log_alpha, a_upd), alpha_opt=a_opt)
             metrics["alpha_loss"] = a_loss

@@ -58,11 +58,16 @@ class LoopConfig:
     checkpoint_every: int = 100  # iterations
     checkpoint_buffer: bool = True  # include the replay buffer in checkpoints (exact resume)
     max_wall_s: float = 0.0  # stop (then evaluate and save as usual) after this wall time; 0 = off
+    # Data parallelism over this many local devices (0 = all JAX sees): envs, replay buffer and
+    # minibatches are split over a 1-D device mesh, gradients averaged (shard_map + pmean).
+    devices: int = 0
 
     def validate(self):
         if min(self.total_env_steps, self.num_envs, self.steps_per_iter, self.log_every,
                self.eval_episodes, self.eval_steps, self.checkpoint_every) < 1:
             return "train.* sizes must be >= 1"
+        if self.devices < 0:
+            return "train.devices must be >= 0 (0 = all local devices)"
         if self.critic_updates_per_iter < 0 or self.initial_random_steps < 0:
             return "train.critic_updates_per_iter and train.initial_random_steps must be >= 0"
         return None
@@ -104,15 +109,56 @@ class OffPolicyTrainer:
             raise ValueError(f"train.critic_updates_per_iter ({loop.critic_updates_per_iter}) must be a "
                              f"multiple of redq.critic_updates_per_actor_update ({G})")
         self.env_cfg, self.redq_cfg, self.loop = env_cfg, redq_cfg, loop
+        self.n_dev = resolve_devices(loop.devices)
+        n = self.n_dev
+        if loop.num_envs % n or redq_cfg.batch_size % n:
+            raise ValueError(f"train.num_envs ({loop.num_envs}) and redq.batch_size ({redq_cfg.batch_size}) must be "
+                             f"multiples of the {n} devices (train.devices)")
+        self.local_envs, self.local_batch = loop.num_envs // n, redq_cfg.batch_size // n
+        self.axis = "d" if n > 1 else None
         self.env = GuideDogEnv(env_cfg, num_envs=loop.num_envs)
         self.batched = BatchedEnv(self.env, loop.num_envs)
         self.obs_dim, self.act_dim = self.env.observation_size, self.env.action_size
-        self.agent = REDQ(redq_cfg, self.obs_dim, self.act_dim)
+        self.agent = REDQ(redq_cfg, self.obs_dim, self.act_dim, axis_name=self.axis)
         self.num_actor_updates = loop.critic_updates_per_iter // G
         self.sample_reuse = loop.critic_updates_per_iter * redq_cfg.batch_size / loop.insert_size
-        self.collect_random = jax.jit(lambda ts: self._iterate(ts, random=True, learn=False), donate_argnums=0)
-        self.iterate = jax.jit(lambda ts: self._iterate(ts, random=False, learn=True), donate_argnums=0)
+        self.mesh = jax.sharding.Mesh(np.array(jax.devices()[:n]), ("d",)) if n > 1 else None
+        self.collect_random = self._compile(lambda ts: self._iterate(ts, random=True, learn=False))
+        self.iterate = self._compile(lambda ts: self._iterate(ts, random=False, learn=True))
         self._evaluator = None
+
+    # --------------------------------------------------------------------- data parallelism
+    def specs(self, ts: TrainState):
+        """PartitionSpecs of a TrainState: per-env and per-transition arrays split over the
+        devices along their leading axis, everything else (networks, counters, key) replicated."""
+        P = jax.sharding.PartitionSpec
+        rep = lambda t: jax.tree_util.tree_map(lambda _: P(), t)
+        split = lambda t: jax.tree_util.tree_map(lambda _: P("d"), t)
+        return TrainState(agent=rep(ts.agent), norm=rep(ts.norm), env=split(ts.env),
+                          buffer=replay.Buffer(data=split(ts.buffer.data), ptr=P(), size=P()),
+                          key=P(), env_steps=P(), updates=P(), cls_carry=split(ts.cls_carry))
+
+    def place(self, ts: TrainState) -> TrainState:
+        """Put a (host or single-device) TrainState on the mesh with its shardings."""
+        if self.mesh is None:
+            return ts
+        shard = jax.tree_util.tree_map(lambda spec: jax.sharding.NamedSharding(self.mesh, spec), self.specs(ts),
+                                       is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec))
+        return jax.device_put(ts, shard)
+
+    def _compile(self, fn):
+        if self.mesh is None:
+            return jax.jit(fn, donate_argnums=0)
+        cache = {}
+
+        def run(ts):
+            if "f" not in cache:
+                specs = self.specs(ts)
+                cache["f"] = jax.jit(jax.shard_map(fn, mesh=self.mesh, in_specs=(specs,), out_specs=(specs, jax.sharding.PartitionSpec()),
+                                                   check_vma=False), donate_argnums=0)
+            return cache["f"](ts)
+
+        return run
 
     # ------------------------------------------------------------------------------ state
     def init(self, key, agent_state: REDQState | None = None, norm: nz.NormState | None = None) -> TrainState:
@@ -130,7 +176,7 @@ class OffPolicyTrainer:
         )
         # every leaf its own buffer: the iteration donates them, and a buffer shared by two leaves
         # (targets initialised to the online networks, obs == last_obs at reset) cannot be donated twice
-        return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), ts)
+        return self.place(jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), ts))
 
     def _cls_init(self):
         if self.classifier is None:
@@ -139,6 +185,11 @@ class OffPolicyTrainer:
 
         params, meta = self.classifier
         return clf.stream_init(params, window=meta.get("window"), batch_shape=(self.loop.num_envs,))
+
+    def _env_ids(self):
+        """Global indices of this device's envs (all envs on one device)."""
+        base = jax.lax.axis_index(self.axis) * self.local_envs if self.axis else 0
+        return base + jnp.arange(self.local_envs)
 
     def _cls_step(self, carry, state):
         """Stream the classifier on the step just taken and write P(human) into the observations."""
@@ -152,13 +203,15 @@ class OffPolicyTrainer:
     def _iterate(self, ts: TrainState, random: bool, learn: bool):
         env, agent, l = self.env, self.agent, self.loop
         key, k_collect, k_update = jax.random.split(ts.key, 3)
+        ids = self._env_ids()
 
         def env_step(carry, k):
             state, cls_carry = carry
+            keys = jax.vmap(lambda i: jax.random.fold_in(k, i))(ids)  # per env: sharding-invariant
             if random:
-                a = jax.random.uniform(k, (l.num_envs, self.act_dim), minval=-1.0, maxval=1.0)
+                a = jax.vmap(lambda kk: jax.random.uniform(kk, (self.act_dim,), minval=-1.0, maxval=1.0))(keys)
             else:
-                a = agent.explore(ts.agent.actor, nz.normalize(ts.norm, state.obs), k)
+                a = agent.explore_per_env(ts.agent.actor, nz.normalize(ts.norm, state.obs), keys)
             nxt = jax.vmap(env.step)(state, a)
             next_obs = nxt.info["last_obs"]
             if self.classifier is not None:
@@ -176,18 +229,24 @@ class OffPolicyTrainer:
 
         (env_state, cls_carry), (trs, ms) = jax.lax.scan(env_step, (ts.env, ts.cls_carry),
                                                          jax.random.split(k_collect, l.steps_per_iter))
-        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), trs)
-        norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze))
+        # env-major order (each env's steps together): the same rows land in the same places of the
+        # buffer whether the envs sit on one device or are split over several
+        flat = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:]), trs)
+        norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze), self.axis)
         buffer = replay.insert(ts.buffer, flat)
+        tot = (lambda x: jax.lax.psum(x, self.axis)) if self.axis else (lambda x: x)
+        avg = (lambda x: jax.lax.pmean(x, self.axis)) if self.axis else (lambda x: x)
         metrics = {
-            "reward": jnp.mean(ms["reward"]), "episodes": jnp.sum(ms["done"]), "falls": jnp.sum(ms["fell"]),
-            "ep_return_sum": jnp.sum(ms["ep_return_sum"]), "ep_length_sum": jnp.sum(ms["ep_length_sum"]),
-            "forward_speed": jnp.mean(ms["forward_speed"]), "unstable": jnp.sum(ms["unstable"]),
+            "reward": avg(jnp.mean(ms["reward"])), "episodes": tot(jnp.sum(ms["done"])), "falls": tot(jnp.sum(ms["fell"])),
+            "ep_return_sum": tot(jnp.sum(ms["ep_return_sum"])), "ep_length_sum": tot(jnp.sum(ms["ep_length_sum"])),
+            "forward_speed": avg(jnp.mean(ms["forward_speed"])), "unstable": tot(jnp.sum(ms["unstable"])),
         }
         agent_state, updates = ts.agent, ts.updates
         if learn and self.num_actor_updates > 0:
             def sample(k):
-                b = replay.sample(buffer, k, self.redq_cfg.batch_size)
+                if self.axis:  # each device draws its slice of the minibatch from its shard
+                    k = jax.random.fold_in(k, jax.lax.axis_index(self.axis))
+                b = replay.sample(buffer, k, self.local_batch)
                 return b._replace(obs=nz.normalize(norm, b.obs), next_obs=nz.normalize(norm, b.next_obs))
 
             agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates)
@@ -215,7 +274,8 @@ class OffPolicyTrainer:
         return self._evaluator
 
     def evaluate(self, ts: TrainState, key) -> dict:
-        per = jax.device_get(self.evaluator()((ts.agent.actor, ts.norm), key))
+        params = jax.device_get((ts.agent.actor, ts.norm))  # host copies: the evaluator is single-device
+        per = jax.device_get(self.evaluator()(params, key))
         return summarize(per, clip_speed=self._clip_speed(), max_step_reward=self.env_cfg.reward.max_step_reward,
                          steps=self.loop.eval_steps)
 
@@ -280,6 +340,16 @@ def restore_checkpoint(mgr, template: TrainState) -> tuple[TrainState, dict]:
     return ts, meta
 
 
+def resolve_devices(n: int) -> int:
+    """train.devices -> the number of local devices to use (0 = all)."""
+    have = jax.local_device_count()
+    if n == 0:
+        return have
+    if n > have:
+        raise ValueError(f"train.devices = {n}, but JAX sees {have} local device(s)")
+    return n
+
+
 CURVE_KEYS = ("eval_return", "eval_length", "train_episode_return", "train_episode_length", "reward",
               "critic_loss", "q_mean", "alpha")
 
@@ -296,6 +366,8 @@ def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
     iteration, wall0 = 0, 0.0
     if mgr.latest_step() is not None:
         ts, meta = restore_checkpoint(mgr, ts)
+        if hasattr(trainer, "place"):
+            ts = trainer.place(ts)
         iteration, wall0 = meta["iteration"], meta.get("wall_time_s", 0.0)
         print(f"resuming {run_dir} from iteration {iteration} ({meta['env_steps']} env steps)", flush=True)
     log = MetricsLogger(run_dir, resume_step=iteration if iteration else None)

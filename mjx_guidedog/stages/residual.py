@@ -146,6 +146,8 @@ class ResidualTrainer:
     def __init__(self, cfg: ResidualConfig, pre: pretrained.Pretrained, cls_init: tuple | None):
         self.cfg, self.loop, self.env_cfg, self.redq_cfg = cfg, cfg.train, cfg.env, cfg.redq
         l = cfg.train
+        if l.devices > 1:  # its classifier windows and gated updates are not split over a mesh yet
+            raise GuidedogInputError("train.devices", f"the residual stage trains on one device, got {l.devices}")
         if pre.obs_dim != BASE_OBS_DIM:
             raise GuidedogInputError(pre.source, f"the base policy must read the {BASE_OBS_DIM}-D pre-training observation")
         self.pre = pre

@@ -1,0 +1,72 @@
+"""Run by tests/test_sharding.py in a subprocess with 4 forced host (CPU) devices: one sharded
+iteration against the single-device iteration on the same data. Prints a JSON report."""
+
+import os
+
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+os.environ["JAX_PLATFORMS"] = "cpu"
+
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mjx_guidedog.agents.redq import REDQConfig  # noqa: E402
+from mjx_guidedog.agents.replay import Transition  # noqa: E402
+from mjx_guidedog.env import EnvConfig  # noqa: E402
+from mjx_guidedog.stages.offpolicy import LoopConfig, OffPolicyTrainer  # noqa: E402
+
+P = jax.sharding.PartitionSpec
+
+
+def maxdiff(a, b):
+    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64)))) if np.size(x) else 0.0
+               for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def main():
+    assert jax.local_device_count() == 4, jax.devices()
+    redq = REDQConfig(variant="ft", num_critics=3, critic_hidden=(16, 16), actor_hidden=(16, 16), batch_size=16,
+                      critic_updates_per_actor_update=2)
+    # capacity == one insert: the buffer rows line up between layouts
+    loop = LoopConfig(total_env_steps=64, num_envs=8, steps_per_iter=2, critic_updates_per_iter=2, initial_random_steps=0,
+                      replay_capacity=16, normalizer_freeze=10**9, eval_episodes=2, eval_steps=10)
+    single = OffPolicyTrainer(EnvConfig(), redq, dataclasses.replace(loop, devices=1))
+    multi = OffPolicyTrainer(EnvConfig(), redq, dataclasses.replace(loop, devices=4))
+    key = jax.random.PRNGKey(0)
+    ts1, ts4 = single.init(key), multi.init(key)
+    out = {"devices": jax.local_device_count(),
+           "env_sharding": str(jax.tree_util.tree_leaves(ts4.env)[0].sharding)}
+    # 1. collection (policy actions with per-env noise), normaliser and buffer insert
+    ts1, m1 = single.iterate(ts1)
+    ts4, m4 = multi.iterate(ts4)
+    out["buffer_obs"] = maxdiff(ts1.buffer.data.obs, ts4.buffer.data.obs)
+    out["buffer_reward"] = maxdiff(ts1.buffer.data.reward, ts4.buffer.data.reward)
+    out["normalizer"] = maxdiff((ts1.norm.mean, ts1.norm.var), (ts4.norm.mean, ts4.norm.var))
+    out["env_qpos"] = maxdiff(ts1.env.pipeline_state.qpos, ts4.env.pipeline_state.qpos)
+    out["metric_reward"] = abs(float(m1["reward"]) - float(m4["reward"]))
+    out["env_steps"] = [int(ts1.env_steps), int(ts4.env_steps)]
+    # 2. the REDQ update on the same minibatch (split over the 4 devices vs whole on one)
+    k = jax.random.PRNGKey(1)
+    B = redq.batch_size
+    batch = Transition(obs=jax.random.normal(k, (B, single.obs_dim)), action=jax.random.uniform(k, (B, 12), minval=-1, maxval=1),
+                       reward=jax.random.uniform(k, (B,)), next_obs=jax.random.normal(jax.random.fold_in(k, 1), (B, single.obs_dim)),
+                       discount=(jnp.arange(B) % 3 > 0).astype(jnp.float32))
+    st0 = jax.device_get(ts1.agent)
+    st_single, _ = jax.jit(lambda st: single.agent.update(st, lambda _: batch, k, 3))(st0)
+
+    def local(st, b):
+        return multi.agent.update(st, lambda _: b, k, 3)
+
+    f = jax.jit(jax.shard_map(local, mesh=multi.mesh, in_specs=(P(), P("d")), out_specs=(P(), P()), check_vma=False))
+    st_multi, _ = f(st0, batch)
+    out["update_actor"] = maxdiff(st_single.actor, st_multi.actor)
+    out["update_critic"] = maxdiff(st_single.critic, st_multi.critic)
+    out["update_moved"] = maxdiff(st0.critic, st_single.critic)
+    print("RESULT " + json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

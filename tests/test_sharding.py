@@ -1,0 +1,39 @@
+"""Data-parallel training over a device mesh, checked on 4 forced CPU devices (subprocess:
+XLA_FLAGS must be set before JAX starts)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def report():
+    r = subprocess.run([sys.executable, str(Path(__file__).with_name("sharding_check.py"))],
+                       capture_output=True, text=True, timeout=1800, env={**os.environ, "PYTHONUNBUFFERED": "1",
+                            "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])})
+    assert r.returncode == 0, r.stderr[-3000:]
+    line = [l for l in r.stdout.splitlines() if l.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT "):])
+
+
+def test_envs_are_split_over_the_devices(report):
+    assert report["devices"] == 4
+    assert "NamedSharding" in report["env_sharding"] and "'d'" in report["env_sharding"]
+    assert report["env_steps"] == [16, 16]
+
+
+def test_sharded_collection_equals_single_device(report):
+    # the same envs step with the same per-env exploration noise wherever they live
+    assert report["env_qpos"] < 1e-5
+    assert report["buffer_obs"] < 1e-5 and report["buffer_reward"] < 1e-6
+    assert report["normalizer"] < 1e-4  # statistics merged over the devices
+    assert report["metric_reward"] < 1e-6
+
+
+def test_sharded_update_equals_single_device_on_the_same_batch(report):
+    assert report["update_moved"] > 1e-4  # the update did something
+    assert report["update_actor"] < 1e-5 and report["update_critic"] < 1e-5
