@@ -181,11 +181,6 @@ def scripted_controller(env, blend: float = 0.6) -> Callable:
 
 def policy_controller(path: str, env) -> Callable:
     """Batched act_fn from a pre-trained policy: mjx_guidedog.policy.load(path).act(obs)."""
-    import importlib.util
-
-    if importlib.util.find_spec("mjx_guidedog.policy") is None:
-        raise GuidedogInputError("--init", "mjx_guidedog.policy is not available in this version; "
-                                 "leave --init out to use the scripted controller")
     from . import policy
 
     pol = policy.load(path)
