@@ -1,0 +1,518 @@
+"""The paper's Tables I and II and Fig. 4-style learning curves, at any scale.
+
+    python experiments/paper_tables.py [--preset gpu] [--steps N] [--seeds 0 1 2] [--runs-dir DIR]
+        [--out-dir DIR] [--episodes 100] [--eval-steps 600] [--eval-seed 0] [--jobs 1]
+        [--set key=value ...] [--no-train] [--dr] [--tiny]
+
+1. Trains the four pre-training variants (perturbation none | gait | random | both) for each seed
+   through the train CLI (`python -m mjx_guidedog.train --stage pretrain`, one subprocess per run,
+   `--jobs` at a time) into RUNS_DIR/pretrain-<variant>-s<seed>/. A run directory that already
+   holds policy.msgpack is reused, one without it is resumed by the CLI (same command), so the
+   script can be re-run after an interruption or pointed at runs trained elsewhere. `--no-train`
+   only evaluates what exists. The subprocesses share JAX's persistent compilation cache
+   (JAX_COMPILATION_CACHE_DIR; default the train CLI's ~/.cache/mjx_guidedog/jax), so a variant's
+   second seed reuses the first seed's compiled iteration.
+2. Evaluates every policy with `mjx_guidedog.evaluate.evaluate_policy` (deterministic policy,
+   `--episodes` episodes of `--eval-steps` control steps, the same evaluation seed for every policy,
+   domain randomisation off unless --dr):
+     Table I   the baseline (variant "none") without perturbation and under the human gait force
+               of the HELD-OUT people (gait_split=heldout) at the harness;
+     Table II  all four variants under the held-out people's gait force (PAPER Table II: 100
+               episodes, a person not seen in training).
+   Each table puts the paper's number beside ours: mean +- std over seeds of the per-seed mean
+   return, a 95% confidence interval over seeds (Student t), and, since the paper's returns are on
+   its own scale, our return normalised by the largest possible return (summary
+   ["normalized_return"]: return / (max step reward x episode steps)).
+3. Plots Fig. 4-style learning curves from each run's metrics.jsonl: the trainer's periodic
+   evaluation return (under the variant's own training perturbation) and the completed training
+   episodes' return against env steps, mean over seeds with a +-1 std band.
+
+Outputs in OUT_DIR: table1.md, table2.md (each with the command, machine, devices, seeds and wall
+times), learning_curves.png, paper_tables.json (every per-seed evaluation summary). Training logs go
+to RUNS_DIR/logs/.
+
+--tiny is the CPU-sized version for CI: smoke preset (384 env steps, no uniform-random warm-up),
+the perturbations' first off interval shortened to 0-0.1 s (see TINY), seeds 0 1, 8 episodes x 100
+steps, 2 training subprocesses at a time, XLA's CPU backend at -O0 (XLA_FLAGS, unless already set:
+compiling is most of a tiny run's time and -O0 cuts it by about 40%), outputs in
+experiments/results/paper_tables_tiny/.
+Its numbers show that the pipeline runs; they do not reproduce the paper (that needs the gpu preset
+on a GPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+VARIANTS = ("none", "gait", "random", "both")
+VARIANT_LABELS = {"none": "baseline (no perturbation)", "gait": "human gait", "random": "random pushes",
+                  "both": "random pushes + human gait"}
+# The paper's own numbers ("Teaching a Robotic Guide Dog to Walk with Human User"), on its scale.
+PAPER_TABLE_I = {"none": 337.1, "gait": 329.3}  # baseline return without / with human gait perturbation
+PAPER_TABLE_II = {"none": 169.3, "random": 228.9, "gait": 204.2, "both": 221.1}  # unseen person's gait force
+PAPER_NAME = '"Teaching a Robotic Guide Dog to Walk with Human User"'
+
+TINY_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+TINY = {"preset": "smoke", "seeds": [0, 1], "episodes": 8, "eval_steps": 100, "jobs": 2,
+        "runs_dir": REPO / "runs" / "paper_tables_tiny", "out_dir": HERE / "results" / "paper_tables_tiny",
+        # smoke's 64 uniform-random steps need a jitted function of their own: at 384 env steps in all
+        # they add a compile per variant and nothing else
+        "sets": ["train.initial_random_steps=0",
+                 # smoke episodes fall within ~10 steps, before the default first "off" interval of the
+                 # perturbations (gait 1-3 s, push 0.5-3 s) ends: the four variants would train
+                 # bit-identically and evaluate alike. Starting the forces within 0.1 s makes them act
+                 # (also in evaluation, which keeps the policy's perturbation timing).
+                 "env.perturb.gait_off_s=[0.0,0.1]", "env.perturb.push_off_s=[0.0,0.1]"]}
+FULL = {"preset": "gpu", "seeds": [0, 1, 2], "episodes": 100, "eval_steps": 600, "jobs": 1,
+        "runs_dir": REPO / "runs" / "paper_tables", "out_dir": HERE / "results" / "paper_tables", "sets": []}
+
+
+# ------------------------------------------------------------------------------ shared helpers
+def run_name(variant: str, seed: int) -> str:
+    return f"pretrain-{variant}-s{seed}"  # the train CLI's default run name
+
+
+def default_cache_dir() -> str:
+    """JAX_COMPILATION_CACHE_DIR if set, else the train CLI's default."""
+    env = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if env:
+        return env
+    return str(Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "mjx_guidedog" / "jax")
+
+
+def setup_jax_env(tiny: bool) -> str:
+    """Environment for this process and its subprocesses; call before jax is imported.
+    Returns the compilation cache directory."""
+    cache = default_cache_dir()
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
+    if tiny and not os.environ.get("XLA_FLAGS"):
+        os.environ["XLA_FLAGS"] = TINY_XLA_FLAGS
+    return cache
+
+
+def cache_note(cache: str) -> str:
+    """'JAX compilation cache DIR (N entries at start)': tells a cold run's wall times from a warm one's."""
+    d = Path(cache)
+    n = sum(1 for _ in d.iterdir()) if d.is_dir() else 0
+    return f"JAX compilation cache `{cache}` ({n} entries at start{', cold' if n == 0 else ''})"
+
+
+def enable_compile_cache(cache: str) -> None:
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def machine_description() -> str:
+    cpu = platform.processor() or "cpu"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = ", load average at start %.1f" % os.getloadavg()[0] if hasattr(os, "getloadavg") else ""
+    return f"{cpu}, {os.cpu_count()} cores visible, {platform.system()} {platform.release()}, Python {platform.python_version()}{load}"
+
+
+def jax_description() -> str:
+    import jax
+
+    devs = jax.devices()
+    return f"jax {jax.__version__}, {len(devs)} x {devs[0].device_kind} ({jax.default_backend()})"
+
+
+def command_line() -> str:
+    return "python " + " ".join(shlex.quote(a) for a in [os.path.relpath(sys.argv[0], REPO)] + sys.argv[1:])
+
+
+def write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def t_quantile_975(df: int) -> float:
+    """Two-sided 95% Student t quantile (scipy when available, else the normal 1.96)."""
+    try:
+        from scipy import stats
+
+        return float(stats.t.ppf(0.975, df))
+    except ImportError:
+        return 1.96
+
+
+def across_seeds(values) -> dict:
+    """mean, sample std and 95% CI half-width (t, df = n - 1) of per-seed values."""
+    import numpy as np
+
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], np.float64)
+    n = len(v)
+    if n == 0:
+        return {"mean": None, "std": None, "ci95": None, "n": 0, "values": []}
+    sd = float(v.std(ddof=1)) if n > 1 else 0.0
+    ci = t_quantile_975(n - 1) * sd / math.sqrt(n) if n > 1 else None
+    return {"mean": float(v.mean()), "std": sd, "ci95": ci, "n": n, "values": [float(x) for x in v]}
+
+
+def fmt_seeds(a: dict, digits: int = 1) -> str:
+    if not a["n"]:
+        return "n/a"
+    s = f"{a['mean']:.{digits}f} +- {a['std']:.{digits}f}"
+    if a["ci95"] is not None:
+        s += f" [+-{a['ci95']:.{digits}f}]"
+    return s
+
+
+def read_policy_runs(runs_dir: Path, variants, seeds) -> dict:
+    """{variant: {seed: run_dir}} for the run directories that hold a policy.msgpack."""
+    out = {}
+    for v in variants:
+        for s in seeds:
+            d = Path(runs_dir) / run_name(v, s)
+            if (d / "policy.msgpack").is_file():
+                out.setdefault(v, {})[s] = d
+    return out
+
+
+# ------------------------------------------------------------------------------------ training
+def train_command(args, variant: str, seed: int, run_dir: Path) -> list[str]:
+    cmd = [sys.executable, "-m", "mjx_guidedog.train", "--stage", "pretrain", "--perturb", variant,
+           "--preset", args.preset, "--seed", str(seed), "--workdir", str(run_dir)]
+    if args.steps is not None:
+        cmd += ["--steps", str(args.steps)]
+    for kv in args.sets:
+        cmd += ["--set", kv]
+    return cmd
+
+
+def train_all(args) -> dict:
+    """Train what is missing; returns {run_name: info} for every variant x seed."""
+    runs_dir = Path(args.runs_dir)
+    logs = runs_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    todo, info = [], {}
+    for seed in args.seeds:  # seed-major: a variant's first seed compiles, the later ones reuse the cache
+        for v in VARIANTS:
+            d = runs_dir / run_name(v, seed)
+            if (d / "policy.msgpack").is_file():
+                info[d.name] = {"trained_now": False}
+            elif args.no_train:
+                info[d.name] = {"trained_now": False, "missing": True}
+            else:
+                todo.append((v, seed, d))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+    def one(job):
+        v, seed, d = job
+        cmd = train_command(args, v, seed, d)
+        log = logs / f"{d.name}.log"
+        t0 = time.time()
+        with log.open("w") as f:
+            f.write("$ " + " ".join(shlex.quote(c) for c in cmd) + "\n")
+            f.flush()
+            rc = subprocess.run(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, cwd=REPO).returncode
+        wall = time.time() - t0
+        print(f"  {d.name}: rc {rc}, {wall:.0f} s (log {log})", flush=True)
+        return d.name, {"trained_now": True, "rc": rc, "subprocess_wall_s": wall, "log": str(log),
+                        "command": " ".join(shlex.quote(c) for c in cmd[1:])}
+
+    if todo:
+        print(f"training {len(todo)} run(s), {args.jobs} at a time, into {runs_dir}", flush=True)
+        with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+            for name, i in pool.map(one, todo):
+                info[name] = i
+    failed = [n for n, i in info.items() if i.get("rc", 0) != 0]
+    if failed:
+        for n in failed:
+            tail = Path(info[n]["log"]).read_text()[-2000:]
+            print(f"training {n} failed (rc {info[n]['rc']}); end of {info[n]['log']}:\n{tail}", file=sys.stderr)
+        raise SystemExit(1)
+    return info
+
+
+# ---------------------------------------------------------------------------------- evaluation
+def evaluate_runs(runs: dict, args) -> dict:
+    """{variant: {seed: {"gait_heldout": summary, ["none": summary]}}}."""
+    from mjx_guidedog import policy as policy_lib
+    from mjx_guidedog.evaluate import evaluate_policy
+
+    out = {}
+    for v, by_seed in runs.items():
+        for seed, d in sorted(by_seed.items()):
+            pol = policy_lib.load(d / "policy.msgpack")
+            evs = {}
+            settings = [("gait_heldout", "gait")] + ([("none", "none")] if v == "none" else [])
+            for name, perturb in settings:
+                t0 = time.time()
+                evs[name] = evaluate_policy(pol, episodes=args.episodes, steps=args.eval_steps, perturb=perturb,
+                                            gait_split="heldout", dr=args.dr, seed=args.eval_seed)
+                evs[name]["call_wall_s"] = time.time() - t0
+                print(f"  {d.name} [{name}]: return {evs[name]['episode_return']['mean']:.2f}, "
+                      f"fall rate {evs[name]['fell']['mean']:.2f} ({time.time() - t0:.0f} s)", flush=True)
+            out.setdefault(v, {})[seed] = evs
+    return out
+
+
+QUANTITIES = (("return", lambda s: s["episode_return"]["mean"]),
+              ("normalized_return", lambda s: s["normalized_return"]["mean"]),
+              ("fall_rate", lambda s: s["fell"]["mean"]),
+              ("episode_length", lambda s: s["episode_length"]["mean"]),
+              ("forward_speed", lambda s: s["forward_speed"]["mean"]),
+              ("walking_rate", lambda s: s.get("walking_rate")))
+
+
+def aggregate(evals: dict, variant: str, name: str) -> dict:
+    per_seed = {seed: e[name] for seed, e in evals.get(variant, {}).items() if name in e}
+    agg = {q: across_seeds([f(s) for s in per_seed.values()]) for q, f in QUANTITIES}
+    agg["seeds"] = sorted(per_seed)
+    return agg
+
+
+def table_rows(rows) -> str:
+    head = ("| {label} | paper ({paper}) | ours: return, mean +- std over seeds [95% CI] | ours: normalised return "
+            "| ours: fall rate | ours: episode length (steps) | ours: return per seed |")
+    lines = []
+    for i, (label, paper_col, paper_val, agg) in enumerate(rows):
+        if i == 0:
+            lines.append(head.format(label=label[0], paper=paper_col))
+            lines.append("|---|---|---|---|---|---|---|")
+        per = ", ".join(f"s{s}: {x:.1f}" for s, x in zip(agg["seeds"], agg["return"]["values"])) or "n/a"
+        lines.append(f"| {label[1]} | {paper_val:.1f} | {fmt_seeds(agg['return'])} | "
+                     f"{fmt_seeds(agg['normalized_return'], 3)} | {fmt_seeds(agg['fall_rate'], 2)} | "
+                     f"{fmt_seeds(agg['episode_length'], 0)} | {per} |")
+    return "\n".join(lines)
+
+
+def ordering(values: dict) -> str:
+    """'a > b = c' by value, ties (within 1e-6 relative) joined by '='."""
+    keys = sorted((k for k in values if values[k] is not None), key=lambda k: -values[k])
+    out = ""
+    for i, k in enumerate(keys):
+        if i:
+            prev = values[keys[i - 1]]
+            out += " = " if abs(prev - values[k]) <= 1e-6 * max(abs(prev), 1e-12) else " > "
+        out += VARIANT_LABELS[k]
+    return out
+
+
+# ---------------------------------------------------------------------------- learning curves
+def plot_learning_curves(runs: dict, png: Path, title: str) -> dict:
+    """Fig. 4 style: eval_return and train_episode_return vs env steps, mean over seeds +- 1 std.
+    Returns {variant: {key: {"x": [...], "mean": [...], "std": [...], "seeds": n}}}."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from mjx_guidedog.metrics import read_jsonl
+
+    keys = (("eval_return", "evaluation return (own training perturbation)"),
+            ("train_episode_return", "training episode return"))
+    curves = {}
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    colors = dict(zip(VARIANTS, ("tab:gray", "tab:blue", "tab:orange", "tab:green")))
+    for v in VARIANTS:
+        for ax, (k, ylabel) in zip(axes, keys):
+            series = []
+            for seed, d in sorted(runs.get(v, {}).items()):
+                rows = read_jsonl(d / "metrics.jsonl") if (d / "metrics.jsonl").is_file() else []
+                pts = sorted({int(r["env_steps"]): float(r[k]) for r in rows
+                              if r.get(k) is not None and r.get("env_steps") is not None}.items())
+                if pts:
+                    series.append(np.asarray(pts, np.float64))
+            if not series:
+                continue
+            lo, hi = max(s[0, 0] for s in series), min(s[-1, 0] for s in series)
+            grid = np.unique(np.concatenate([s[:, 0] for s in series]))
+            grid = grid[(grid >= lo) & (grid <= hi)]
+            if grid.size == 0:
+                grid = np.asarray([hi])
+            ys = np.stack([np.interp(grid, s[:, 0], s[:, 1]) for s in series])
+            mean, std = ys.mean(0), (ys.std(0, ddof=1) if len(series) > 1 else np.zeros(len(grid)))
+            label = f"{VARIANT_LABELS[v]} ({len(series)} seeds)"
+            if grid.size > 1:
+                ax.plot(grid, mean, color=colors[v], lw=1.6, label=label)
+                ax.fill_between(grid, mean - std, mean + std, color=colors[v], alpha=0.2, lw=0)
+            else:
+                ax.errorbar(grid, mean, yerr=std, fmt="o", color=colors[v], capsize=3, label=label)
+            curves.setdefault(v, {})[k] = {"x": grid.tolist(), "mean": mean.tolist(), "std": std.tolist(),
+                                           "seeds": len(series)}
+    for ax, (k, ylabel) in zip(axes, keys):
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = png.with_name(png.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(png)
+    return curves
+
+
+# --------------------------------------------------------------------------------------- main
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("--tiny", action="store_true", help="CPU-sized CI version (see below)")
+    p.add_argument("--preset", default=None, help="train preset (default gpu; tiny: smoke)")
+    p.add_argument("--steps", type=int, default=None, help="env steps per training run (default: the preset's)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="training seeds (default 0 1 2; tiny: 0 1)")
+    p.add_argument("--runs-dir", type=Path, default=None)
+    p.add_argument("--out-dir", type=Path, default=None)
+    p.add_argument("--episodes", type=int, default=None, help="evaluation episodes per policy (default 100)")
+    p.add_argument("--eval-steps", type=int, default=None, help="control steps per evaluation episode (default 600)")
+    p.add_argument("--eval-seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=None, help="training subprocesses at a time (default 1; tiny: 2)")
+    p.add_argument("--set", dest="sets", action="append", default=None, metavar="KEY=VALUE",
+                   help="train config override, repeatable (replaces tiny's own)")
+    p.add_argument("--no-train", action="store_true", help="only evaluate the runs that exist")
+    p.add_argument("--dr", action="store_true", help="domain randomisation on in evaluation")
+    a = p.parse_args(argv)
+    base = TINY if a.tiny else FULL
+    for k in ("preset", "seeds", "episodes", "eval_steps", "jobs", "runs_dir", "out_dir", "sets"):
+        if getattr(a, k) is None:
+            setattr(a, k, base[k])
+    if a.episodes < 2 or a.eval_steps < 1 or (a.steps is not None and a.steps < 1):
+        p.error("--episodes must be >= 2, --eval-steps and --steps >= 1")
+    if len(set(a.seeds)) != len(a.seeds):
+        p.error("--seeds must be distinct")
+    return a
+
+
+def main(argv=None) -> int:
+    t_start = time.time()
+    a = parse_args(argv)
+    cache = setup_jax_env(a.tiny)
+    machine = machine_description()
+    cache_at_start = cache_note(cache)
+    train_info = train_all(a)
+    t_trained = time.time()
+
+    enable_compile_cache(cache)
+    runs = read_policy_runs(a.runs_dir, VARIANTS, a.seeds)
+    if not runs:
+        print(f"no policies under {a.runs_dir}", file=sys.stderr)
+        return 1
+    print(f"evaluating {sum(len(r) for r in runs.values())} policies: {a.episodes} episodes x {a.eval_steps} steps",
+          flush=True)
+    evals = evaluate_runs(runs, a)
+    t_evaluated = time.time()
+    curves_png = a.out_dir / "learning_curves.png"
+    curves = plot_learning_curves(runs, curves_png, f"Pre-training learning curves ({a.preset} preset, "
+                                  f"mean over seeds, band +-1 std)")
+
+    table1 = {"none": aggregate(evals, "none", "none"), "gait": aggregate(evals, "none", "gait_heldout")}
+    table2 = {v: aggregate(evals, v, "gait_heldout") for v in VARIANTS}
+    # per-run training facts from the run directories
+    runs_meta = {}
+    for v in VARIANTS:
+        for s in a.seeds:
+            d = Path(a.runs_dir) / run_name(v, s)
+            m = {"run_dir": str(d), **train_info.get(d.name, {})}
+            fe = d / "final_eval.json"
+            if fe.is_file():
+                f = json.loads(fe.read_text())
+                m.update(train_env_steps=f.get("env_steps"), train_wall_s=f.get("wall_time_s"),
+                         train_device=f.get("device"))
+            runs_meta[d.name] = m
+    import jax  # noqa: F401  (initialised by the evaluation)
+
+    eval_device = jax_description()
+    train_devices = sorted({m["train_device"] for m in runs_meta.values() if m.get("train_device")})
+    train_walls = [m["train_wall_s"] for m in runs_meta.values() if m.get("train_wall_s") is not None]
+    n_now = sum(1 for m in runs_meta.values() if m.get("trained_now"))
+    train_steps = sorted({m["train_env_steps"] for m in runs_meta.values() if m.get("train_env_steps")})
+    total = time.time() - t_start
+    sub = [m["subprocess_wall_s"] for m in runs_meta.values() if m.get("subprocess_wall_s") is not None]
+    walls = (f"train CLI subprocess wall time per run {min(sub):.0f}-{max(sub):.0f} s; " if sub else "")
+    walls += (f"training wall time per run {min(train_walls):.0f}-{max(train_walls):.0f} s (each run's "
+             f"final_eval.json; sum {sum(train_walls):.0f} s)" if train_walls else "training wall times unknown")
+
+    tiny_note = ""
+    if a.tiny or a.preset != "gpu":
+        tiny_note = (f"\n**These are tiny {a.preset}-preset numbers ({', '.join(map(str, train_steps))} env steps per "
+                     "run): the policies do not walk and the numbers do not reproduce the paper; they show that "
+                     "the pipeline runs end to end. The full runs need a GPU: "
+                     "`python experiments/paper_tables.py --preset gpu --seeds 0 1 2` (add the `--set` "
+                     "overrides the GPU runs use).**\n")
+        if any("_off_s=" in kv for kv in a.sets):
+            tiny_note += ("\nHere the perturbations' first off interval is shortened (`--set env.perturb.*_off_s`, "
+                          "see the training line) so that they act within the few steps a smoke policy stays up; "
+                          "the evaluation keeps each policy's perturbation timing, so the held-out gait force "
+                          "starts within 0.1 s too (the default is 1-3 s).\n")
+    header = (
+        f"Command: `{command_line()}`\n\n"
+        f"Machine: {machine}. Evaluation device: {eval_device}. Training device(s): "
+        f"{', '.join(train_devices) or 'n/a'}. {cache_at_start}; XLA_FLAGS "
+        f"`{os.environ.get('XLA_FLAGS', '')}`.\n\n"
+        f"Training: preset `{a.preset}`, env steps per run {', '.join(map(str, train_steps)) or 'n/a'}, seeds "
+        f"{', '.join(map(str, a.seeds))}, `--set` {' '.join(a.sets) or '(none)'}; {n_now} run(s) trained by this "
+        f"command, the others reused from `{a.runs_dir}`; {walls}; this command's training phase "
+        f"{t_trained - t_start:.0f} s wall ({a.jobs} at a time).\n\n"
+        f"Evaluation: `mjx_guidedog.evaluate.evaluate_policy`, {a.episodes} episodes x {a.eval_steps} control steps "
+        f"({a.eval_steps * 0.033:.1f} s) per policy, deterministic policy, evaluation seed {a.eval_seed} (the same "
+        f"episodes' random draws for every policy), domain randomisation {'on' if a.dr else 'off'}; "
+        f"{t_evaluated - t_trained:.0f} s wall. Whole command: {total:.0f} s wall.\n")
+    scale_note = (
+        "\nOur return is the sum of the imitation reward (PAPER eq. 1 weights, at most "
+        "1 per step) over an episode of at most "
+        f"{a.eval_steps} steps, and an episode ends at a fall; the paper's returns are on its own scale, so "
+        "compare the normalised column (return / largest possible return) and the ordering, not the raw "
+        "numbers. 95% CI: Student t over seeds (n - 1 degrees of freedom) of the per-seed mean return; "
+        "std: sample std over seeds.\n")
+    t1 = [(("evaluation", "without perturbation"), "Table I", PAPER_TABLE_I["none"], table1["none"]),
+          (("evaluation", "with human gait perturbation (held-out people)"), "Table I", PAPER_TABLE_I["gait"],
+           table1["gait"])]
+    md1 = (f"# Table I: the pre-trained baseline without and with human gait perturbation\n\n"
+           f"Paper: {PAPER_NAME}, Table I (its numbers in the paper column). Ours: the variant trained without "
+           f"perturbation (`--perturb none`), evaluated without perturbation and under the gait force of the "
+           f"held-out people at the harness.\n{tiny_note}\n{header}\n{table_rows(t1)}\n{scale_note}")
+    t2 = [(("training perturbation", VARIANT_LABELS[v]), "Table II", PAPER_TABLE_II[v], table2[v]) for v in VARIANTS]
+    ours_means = {v: table2[v]["return"]["mean"] for v in VARIANTS}
+    md2 = (f"# Table II: the four pre-training variants under an unseen person's gait force\n\n"
+           f"Paper: {PAPER_NAME}, Table II (100 episodes, gait force of a person not seen in training, at the "
+           f"harness; its numbers in the paper column). Ours: each variant (`--perturb none|random|gait|both`) "
+           f"evaluated under the gait force of the held-out people at the harness.\n{tiny_note}\n{header}\n"
+           f"{table_rows(t2)}\n\n"
+           f"Ordering by mean return: paper {ordering(PAPER_TABLE_II)}; ours {ordering(ours_means)}.\n{scale_note}\n"
+           f"Learning curves (Fig. 4 style): ![curves](learning_curves.png)\n")
+    write_atomic(a.out_dir / "table1.md", md1)
+    write_atomic(a.out_dir / "table2.md", md2)
+    blob = {"command": command_line(), "machine": machine, "eval_device": eval_device,
+            "compile_cache": cache_at_start, "xla_flags": os.environ.get("XLA_FLAGS", ""), "preset": a.preset,
+            "steps": a.steps, "sets": a.sets, "seeds": a.seeds, "episodes": a.episodes, "eval_steps": a.eval_steps,
+            "eval_seed": a.eval_seed, "dr": a.dr, "tiny": a.tiny,
+            "paper": {"table_I": PAPER_TABLE_I, "table_II": PAPER_TABLE_II, "source": PAPER_NAME},
+            "table_I": table1, "table_II": table2, "runs": runs_meta,
+            "evaluations": {v: {str(s): e for s, e in by.items()} for v, by in evals.items()},
+            "learning_curves": curves,
+            "wall_time_s": {"train_phase": t_trained - t_start, "evaluation": t_evaluated - t_trained, "total": total}}
+    write_atomic(a.out_dir / "paper_tables.json", json.dumps(blob, indent=2))
+    print(md1 + "\n" + md2)
+    print(f"wrote {a.out_dir}/table1.md, table2.md, learning_curves.png, paper_tables.json ({total:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

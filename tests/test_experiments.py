@@ -1,0 +1,187 @@
+"""The paper-reproduction scripts end to end at their --tiny size (subprocesses, CPU):
+experiments/paper_tables.py, experiments/robustness.py, experiments/filmstrip.py.
+
+One pre-training run with paper_tables' tiny training settings (the train CLI, smoke preset) is
+copied into the run directory of every variant x seed, so paper_tables.py skips training (the
+reuse path) and evaluates 8 policies; robustness.py reads the same run directories (and its
+gain-x1 / gain-x0 points are checked against paper_tables' evaluate_policy numbers); filmstrip.py
+renders the committed H100 policy and skips cleanly where offscreen rendering is unavailable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+EXP = REPO / "experiments"
+CACHE = Path(tempfile.gettempdir()) / "mjx_guidedog_test_jax_cache"  # the one test_train_cli.py uses
+ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(CACHE),
+       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "PYTHONUNBUFFERED": "1"}
+VARIANTS = ("none", "gait", "random", "both")
+SEEDS = (0, 1)
+EVAL_STEPS = "50"  # the smoke policy falls within ~10 steps: longer episodes would only cost time
+PAPER_II = {"none": "169.3", "random": "228.9", "gait": "204.2", "both": "221.1"}
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _script(name, *args, timeout=900):
+    return subprocess.run([sys.executable, str(EXP / name), *map(str, args)], env=ENV, cwd=REPO,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def _png_ok(path: Path) -> bool:
+    return path.is_file() and path.stat().st_size > 2000 and path.read_bytes()[:8] == PNG_MAGIC
+
+
+def _paper_tables_module():
+    sys.path.insert(0, str(EXP))
+    try:
+        import paper_tables
+    finally:
+        sys.path.remove(str(EXP))
+    return paper_tables
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("experiments")
+    smoke = root / "smoke"
+    pt = _paper_tables_module()
+    sets = [x for kv in pt.TINY["sets"] for x in ("--set", kv)]
+    r = subprocess.run([sys.executable, "-m", "mjx_guidedog.train", "--stage", "pretrain", "--preset", "smoke",
+                        "--workdir", str(smoke), "--perturb", "both", *sets],
+                       env={**ENV, "XLA_FLAGS": os.environ.get("XLA_FLAGS") or pt.TINY_XLA_FLAGS},
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    runs = root / "runs"
+    for v in VARIANTS:
+        for s in SEEDS:
+            d = runs / f"pretrain-{v}-s{s}"
+            d.mkdir(parents=True)
+            for f in ("policy.msgpack", "metrics.jsonl", "final_eval.json", "config.json"):
+                shutil.copy(smoke / f, d / f)
+    return root, runs
+
+
+@pytest.fixture(scope="module")
+def tables(tiny):
+    root, runs = tiny
+    out = root / "paper_tables"
+    r = _script("paper_tables.py", "--tiny", "--runs-dir", runs, "--out-dir", out, "--eval-steps", EVAL_STEPS)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    return out, r
+
+
+def _rows(md: str) -> list[list[str]]:
+    return [[c.strip() for c in line.strip().strip("|").split("|")] for line in md.splitlines()
+            if line.startswith("|") and not line.startswith("|---")]
+
+
+NUM_CI = re.compile(r"^(-?\d+\.\d+) \+- (\d+\.\d+) \[\+-(\d+\.\d+)\]$")
+
+
+def test_paper_tables_reuse_runs_and_write_tables(tables, tiny):
+    out, r = tables
+    _, runs = tiny
+    assert "training" not in r.stdout.split("evaluating")[0]  # every run dir had policy.msgpack: nothing trained
+    assert not (runs / "logs" / "pretrain-none-s0.log").exists()
+    for name in ("table1.md", "table2.md"):
+        md = (out / name).read_text()
+        for key in ("Command: `python experiments/paper_tables.py --tiny", "Machine:", "Evaluation device:",
+                    "seeds 0, 1", "wall", "do not reproduce the paper"):
+            assert key in md, (name, key)
+    rows2 = _rows((out / "table2.md").read_text())
+    header, body = rows2[0], rows2[1:]
+    assert header[1] == "paper (Table II)" and "normalised" in header[3]
+    assert len(body) == 4
+    labels = {"none": "baseline", "gait": "human gait", "random": "random pushes", "both": "random pushes + human gait"}
+    for row, v in zip(body, VARIANTS):
+        assert row[0].startswith(labels[v]) and row[1] == PAPER_II[v]
+        m = NUM_CI.match(row[2])
+        assert m, row[2]
+        ret = float(m.group(1))
+        norm = float(NUM_CI.match(row[3]).group(1))
+        assert 0 <= norm <= 1 and 0 <= ret <= float(EVAL_STEPS)
+        assert abs(norm - ret / float(EVAL_STEPS)) < 2e-3  # max step reward 1 in pre-training
+        assert 0 <= float(NUM_CI.match(row[4]).group(1)) <= 1  # fall rate
+    rows1 = _rows((out / "table1.md").read_text())
+    assert [r[1] for r in rows1[1:]] == ["337.1", "329.3"]
+    assert all(NUM_CI.match(r[2]) for r in rows1[1:])
+    blob = json.loads((out / "paper_tables.json").read_text())
+    assert set(blob["table_II"]) == set(VARIANTS)
+    for v in VARIANTS:
+        agg = blob["table_II"][v]
+        assert agg["seeds"] == list(SEEDS) and agg["return"]["n"] == 2 and agg["return"]["ci95"] is not None
+        assert set(blob["evaluations"][v]["0"]) >= {"gait_heldout"}
+        assert blob["evaluations"][v]["0"]["gait_heldout"]["settings"]["gait_split"] == "heldout"
+    assert blob["evaluations"]["none"]["0"]["none"]["settings"]["perturb"] == "none"
+    assert blob["paper"]["table_II"]["random"] == 228.9
+    assert _png_ok(out / "learning_curves.png")
+    assert set(blob["learning_curves"]) == set(VARIANTS)
+
+
+def test_robustness_tiny(tiny, tables):
+    root, runs = tiny
+    out = root / "robustness"
+    r = _script("robustness.py", "--tiny", "--runs-dir", runs, "--out-dir", out, "--steps", EVAL_STEPS)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    md = (out / "robustness.md").read_text()
+    assert "Command: `python experiments/robustness.py --tiny" in md and "Wall time:" in md
+    tables_md = md.split("## ")[1:]
+    assert len(tables_md) == 4
+    for t in tables_md:
+        rows = _rows(t)
+        assert rows[0][2:] == ["x0", "x1", "x3"]
+        assert len(rows) == 5  # header + four variants
+        for row in rows[1:]:
+            for cell in row[2:]:
+                mean, sd = (float(x) for x in cell.split(" +- "))
+                assert -1e-9 <= mean <= 1 + 1e-9 and sd >= 0
+    assert _png_ok(out / "robustness.png")
+    blob = json.loads((out / "robustness.json").read_text())
+    assert set(blob["results"]) == set(VARIANTS) and blob["gain_scales"] == [0.0, 1.0, 3.0]
+    # each sweep point is evaluate_policy's evaluation: gain x1 (no pushes) is Table II's held-out gait
+    # evaluation and gain x0 is Table I's unperturbed one (same episodes, steps and evaluation seed)
+    pt = json.loads((tables[0] / "paper_tables.json").read_text())
+    for v in VARIANTS:
+        for s in map(str, SEEDS):
+            sweep = blob["results"][v][s]["gait"]
+            ref = pt["evaluations"][v][s]["gait_heldout"]
+            for k in ("episode_return", "episode_length", "success"):
+                assert sweep["1.0"][k]["mean"] == pytest.approx(ref[k]["mean"], rel=1e-4, abs=1e-5), (v, s, k)
+    ref0 = pt["evaluations"]["none"]["0"]["none"]
+    assert blob["results"]["none"]["0"]["gait"]["0.0"]["episode_return"]["mean"] == pytest.approx(
+        ref0["episode_return"]["mean"], rel=1e-4, abs=1e-5)
+
+
+def test_filmstrip_tiny(tiny):
+    root, _ = tiny
+    png = root / "filmstrip" / "strip.png"
+    r = _script("filmstrip.py", "--tiny", "--out", png)
+    if r.returncode == 3:
+        pytest.skip(f"offscreen rendering unavailable: {r.stderr.strip()[-300:]}")
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert _png_ok(png)
+    blob = json.loads(png.with_suffix(".json").read_text())
+    assert 1 <= len(blob["frame_steps"]) <= 4 and blob["mujoco_gl"] in ("osmesa", "egl", "glfw")
+    assert len(blob["force_trace_n"]) == blob["frame_steps"][-1] + 1
+    assert all(len(f) == 3 for f in blob["frame_force_n"])
+    md = png.with_suffix(".md").read_text()
+    assert "MUJOCO_GL=" in md and "Command:" in md and "Wall time" in md
+
+
+def test_scripts_without_policies_fail_clearly(tmp_path):
+    r = _script("robustness.py", "--runs-dir", tmp_path, "--out-dir", tmp_path / "o", timeout=300)
+    assert r.returncode == 1 and "no policies" in r.stderr
+    r = _script("paper_tables.py", "--no-train", "--runs-dir", tmp_path, "--out-dir", tmp_path / "o", timeout=300)
+    assert r.returncode == 1 and "no policies" in r.stderr
+    assert not (tmp_path / "o").exists()
