@@ -52,7 +52,7 @@ class Progress:
         fill = int(frac * self.width)
         bar = "#" * fill + "-" * (self.width - fill)
         r = self.rate()
-        eta = (self.total - self.n) / r if r > 0 else float("inf")
+        eta = max(self.total - self.n, 0) / r if r > 0 else float("inf")  # a last batch may overshoot
         extra = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.extra.items())
         return (f"{self.desc} [{bar}] {frac * 100:5.1f}% {_fmt_num(self.n)}/{_fmt_num(self.total)} "
                 f"{_fmt_num(r)} {self.unit}/s elapsed {_fmt_time(time.time() - self.t0)} "

@@ -13,7 +13,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mjx_guidedog.agents.redq import REDQConfig  # noqa: E402
+from mjx_guidedog.agents.redq import REDQ, REDQConfig  # noqa: E402
 from mjx_guidedog.agents.replay import Transition  # noqa: E402
 from mjx_guidedog.env import EnvConfig  # noqa: E402
 from mjx_guidedog.stages.offpolicy import LoopConfig, OffPolicyTrainer  # noqa: E402
@@ -48,23 +48,27 @@ def main():
     out["env_qpos"] = maxdiff(ts1.env.pipeline_state.qpos, ts4.env.pipeline_state.qpos)
     out["metric_reward"] = abs(float(m1["reward"]) - float(m4["reward"]))
     out["env_steps"] = [int(ts1.env_steps), int(ts4.env_steps)]
-    # 2. the REDQ update on the same minibatch (split over the 4 devices vs whole on one)
+    # 2. the REDQ update on the same minibatch (split over the 4 devices vs whole on one), for FT's
+    # variant and for REDQ proper (SAC: sampled actions in the target and the actor loss)
     k = jax.random.PRNGKey(1)
     B = redq.batch_size
     batch = Transition(obs=jax.random.normal(k, (B, single.obs_dim)), action=jax.random.uniform(k, (B, 12), minval=-1, maxval=1),
                        reward=jax.random.uniform(k, (B,)), next_obs=jax.random.normal(jax.random.fold_in(k, 1), (B, single.obs_dim)),
                        discount=(jnp.arange(B) % 3 > 0).astype(jnp.float32))
-    st0 = jax.device_get(ts1.agent)
-    st_single, _ = jax.jit(lambda st: single.agent.update(st, lambda _: batch, k, 3))(st0)
-
-    def local(st, b):
-        return multi.agent.update(st, lambda _: b, k, 3)
-
-    f = jax.jit(jax.shard_map(local, mesh=multi.mesh, in_specs=(P(), P("d")), out_specs=(P(), P()), check_vma=False))
-    st_multi, _ = f(st0, batch)
-    out["update_actor"] = maxdiff(st_single.actor, st_multi.actor)
-    out["update_critic"] = maxdiff(st_single.critic, st_multi.critic)
-    out["update_moved"] = maxdiff(st0.critic, st_single.critic)
+    for variant in ("ft", "redq"):
+        cfg = dataclasses.replace(redq, variant=variant)
+        one, four = REDQ(cfg, single.obs_dim, 12), REDQ(cfg, single.obs_dim, 12, axis_name="d")
+        st0 = one.init(jax.random.PRNGKey(2))
+        st_single, m_single = jax.jit(lambda st: one.update(st, lambda _: batch, k, 3))(st0)
+        f = jax.jit(jax.shard_map(lambda st, b: four.update(st, lambda _: b, k, 3), mesh=multi.mesh,
+                                  in_specs=(P(), P("d")), out_specs=(P(), P()), check_vma=False))
+        st_multi, m_multi = f(st0, batch)
+        sfx = "" if variant == "ft" else "_sac"
+        out["update_actor" + sfx] = maxdiff(st_single.actor, st_multi.actor)
+        out["update_critic" + sfx] = maxdiff(st_single.critic, st_multi.critic)
+        out["update_alpha" + sfx] = abs(float(st_single.log_alpha) - float(st_multi.log_alpha))
+        out["update_loss" + sfx] = abs(float(m_single["critic_loss"]) - float(m_multi["critic_loss"]))
+        out["update_moved" + sfx] = maxdiff(st0.critic, st_single.critic)
     print("RESULT " + json.dumps(out))
 
 

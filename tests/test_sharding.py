@@ -34,6 +34,8 @@ def test_sharded_collection_equals_single_device(report):
     assert report["metric_reward"] < 1e-6
 
 
-def test_sharded_update_equals_single_device_on_the_same_batch(report):
-    assert report["update_moved"] > 1e-4  # the update did something
-    assert report["update_actor"] < 1e-5 and report["update_critic"] < 1e-5
+@pytest.mark.parametrize("sfx", ["", "_sac"], ids=["ft_variant", "redq_sac"])
+def test_sharded_update_equals_single_device_on_the_same_batch(report, sfx):
+    assert report["update_moved" + sfx] > 1e-4  # the update did something
+    assert report["update_actor" + sfx] < 1e-5 and report["update_critic" + sfx] < 1e-5
+    assert report["update_alpha" + sfx] < 1e-6 and report["update_loss" + sfx] < 1e-5

@@ -57,11 +57,13 @@ def deterministic_action(actor: Actor, params, obs_norm):
     return jnp.tanh(mean)
 
 
-def sample_action(actor: Actor, params, obs_norm, key):
-    """Reparameterised tanh-Gaussian sample and its log-probability (with the tanh correction)."""
+def sample_action(actor: Actor, params, obs_norm, key, eps=None):
+    """Reparameterised tanh-Gaussian sample and its log-probability (with the tanh correction).
+    eps: the standard-normal noise (shape of the action batch) instead of drawing it from key."""
     mean, log_std = actor.apply(params, obs_norm)
     std = jnp.exp(log_std)
-    eps = jax.random.normal(key, mean.shape)
+    if eps is None:
+        eps = jax.random.normal(key, mean.shape)
     pre = mean + std * eps
     a = jnp.tanh(pre)
     logp = jnp.sum(-0.5 * eps**2 - log_std - 0.5 * jnp.log(2 * jnp.pi), -1)

@@ -110,6 +110,16 @@ class REDQ:
             return tree
         return jax.lax.pmean(tree, self.axis_name)
 
+    def _noise(self, key, batch: int) -> jax.Array:
+        """(batch, action_dim) standard-normal noise of the policy samples in the losses. Sharded,
+        every device draws the noise of the whole minibatch and keeps its own rows, so the update
+        equals the single-device one on the same minibatch (a (B, 12) draw: negligible)."""
+        if self.axis_name is None:
+            return jax.random.normal(key, (batch, self.action_dim))
+        n = jax.lax.psum(1, self.axis_name)
+        full = jax.random.normal(key, (batch * n, self.action_dim))
+        return jax.lax.dynamic_slice_in_dim(full, jax.lax.axis_index(self.axis_name) * batch, batch)
+
     def explore_per_env(self, actor_params, obs_norm, keys):
         """explore with one key per row (B, 2): the noise of an env depends on its own key only,
         whichever device holds it (sharded and single-device runs draw the same actions)."""
@@ -138,7 +148,8 @@ class REDQ:
             a_next = self.act(st.actor_target, batch.next_obs)
             ent = 0.0
         else:
-            a_next, logp = nets.sample_action(self.actor_net, st.actor, batch.next_obs, k_a)
+            a_next, logp = nets.sample_action(self.actor_net, st.actor, batch.next_obs, k_a,
+                                              self._noise(k_a, batch.next_obs.shape[0]))
             ent = -alpha * logp
         idx = self.subset(k_s)
         sub = jax.tree_util.tree_map(lambda x: x[idx], st.critic_target)
@@ -169,7 +180,7 @@ class REDQ:
             logp = jnp.zeros(obs.shape[0])
             alpha = 0.0
         else:
-            a, logp = nets.sample_action(self.actor_net, actor_params, obs, key)
+            a, logp = nets.sample_action(self.actor_net, actor_params, obs, key, self._noise(key, obs.shape[0]))
             alpha = jnp.exp(log_alpha)
         q = jnp.mean(self.q_all(critic_params, obs, a), axis=0)  # mean over ALL heads (REDQ)
         return jnp.mean(alpha * logp - q), logp
