@@ -1,0 +1,76 @@
+"""Summarise a finetune / residual run's follow_eval.json as markdown (every number read from it).
+
+    python experiments/summarize_follow.py RUN_DIR --command "..." --machine "..." [--out FILE]
+
+Writes RUN_DIR/follow_summary.md (or --out): per controller (the pre-trained policy alone and the
+fine-tuned / residual one) the force the person feels during feedback (N), the motion along the
+command, the fraction of episodes that moved the commanded way, falls under feedback, and the
+return and fall rate under random pushes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+ROWS = (("follow", "force", "mean force magnitude at the handle during feedback (N, lower = follows)"),
+        ("follow", "along_command", "motion along the command (m/s or rad, > 0 = the commanded way)"),
+        ("follow", "followed_rate", "episodes that moved the commanded way"),
+        ("follow", "fell_rate", "falls in the feedback episodes"),
+        ("random_push", "episode_return", "return under random pushes (600 steps)"),
+        ("random_push", "fell_rate", "falls under random pushes"))
+INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")
+
+
+def _cell(v) -> str:
+    if isinstance(v, dict):
+        return f"{v['mean']:.3f} +- {v.get('std', 0.0):.3f}"
+    return f"{v:.3f}"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--command", required=True)
+    p.add_argument("--machine", required=True)
+    p.add_argument("--out", type=Path, default=None)
+    a = p.parse_args(argv)
+    path = a.run_dir / "follow_eval.json"
+    if not path.is_file():
+        p.error(f"{path}: not found (the run has not finished its follow evaluation)")
+    res = json.loads(path.read_text())
+    cfg = json.loads((a.run_dir / "config.json").read_text()) if (a.run_dir / "config.json").is_file() else {}
+    final = json.loads((a.run_dir / "final_eval.json").read_text()) if (a.run_dir / "final_eval.json").is_file() else {}
+    names = [k for k in res if k != "device"]
+    lines = [f"# Follow evaluation: {a.run_dir.name}", "", f"Command: `{a.command}`", "",
+             f"Machine: {a.machine} (JAX device: {res.get('device', '?')})", ""]
+    if final:
+        lines += [f"Training: {final.get('env_steps', '?')} env steps, {final.get('updates', '?')} critic updates, "
+                  f"{final.get('wall_time_s', float('nan')):.0f} s wall time (compile included).", ""]
+    if cfg:
+        lines += [f"Base policy: `{cfg.get('init', '?')}`; classifier: `{cfg.get('classifier', '') or 'none'}`.", ""]
+    eps = res[names[0]]["follow"].get("episodes", "?")
+    lines += [f"{eps} feedback episodes (1 s walking, then 4 s of one reactive feedback intent, DR off) and "
+              f"{res[names[0]]['random_push'].get('episodes', '?')} random-push episodes per controller "
+              "(mjx_guidedog/follow_eval.py).", "",
+              "| quantity | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for group, key, label in ROWS:
+        lines.append(f"| {label} | " + " | ".join(_cell(res[n][group][key]) for n in names) + " |")
+    lines += ["", "Per intent (episodes; force N; motion along the command):", "",
+              "| intent | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for it in INTENTS:
+        cells = []
+        for n in names:
+            f = res[n]["follow"]
+            cells.append(f"{f.get(it + '_episodes', 0)} ep; {f.get(it + '_force', float('nan')):.2f} N; "
+                         f"{f.get(it + '_along', float('nan')):+.3f}")
+        lines.append(f"| {it} | " + " | ".join(cells) + " |")
+    out = a.out or a.run_dir / "follow_summary.md"
+    out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
