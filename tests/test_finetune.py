@@ -138,3 +138,15 @@ def test_stage_smoke_run(tmp_path, base_policy, stage, outputs):
     assert rows[-1]["env_steps"] == 256
     if stage == "residual":
         assert any("classifier_loss" in row for row in rows)
+
+
+def test_finetune_refuses_a_policy_of_other_layer_sizes_before_writing(tmp_path, base_policy):
+    """The smoke preset's actor is (32, 32); a policy of other widths is refused with the flag to
+    set, and no run directory is created."""
+    wd = tmp_path / "ft"
+    r = subprocess.run([sys.executable, "-m", "mjx_guidedog.train", "--stage", "finetune", "--preset", "smoke",
+                        "--init", str(base_policy), "--set", "redq.actor_hidden=[48,48]", "--workdir", str(wd)],
+                       env=ENV, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "redq.actor_hidden" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not wd.exists()

@@ -104,7 +104,7 @@ def default_run_name(cfg) -> str:
 
 
 def check_inputs(cfg) -> None:
-    pretrained.load(cfg.init)
+    pretrained.check_actor_sizes(pretrained.load(cfg.init), cfg.redq.actor_hidden)
     if cfg.classifier:
         ClassifierHook.from_file(cfg.classifier)
 

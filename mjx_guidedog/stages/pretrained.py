@@ -68,6 +68,20 @@ def _widen_first(params, old_in: int, extra: int):
     return {"params": {**p["params"], "mlp": mlp}}
 
 
+def hidden_widths(actor_params) -> list[int]:
+    """Hidden layer widths of an actor parameter tree (every Dense kernel but the output's)."""
+    return [int(x.shape[-1]) for x in jax.tree_util.tree_leaves(actor_params) if x.ndim == 2][:-1]
+
+
+def check_actor_sizes(pre: Pretrained, actor_hidden) -> None:
+    """The fine-tuned actor starts as the pre-trained one, so their hidden layers must match."""
+    have = hidden_widths(pre.actor)
+    if have != list(actor_hidden):
+        raise GuidedogInputError(pre.source, f"the pre-trained actor's hidden layers {have} differ from "
+                                 f"redq.actor_hidden {list(actor_hidden)} (add --set redq.actor_hidden="
+                                 f"[{','.join(map(str, have))}])")
+
+
 def widen(pre: Pretrained, new_obs_dim: int, agent: REDQ, key) -> tuple[REDQState, nz.NormState]:
     """A REDQState for `agent` (new obs size) starting from the pre-trained networks; fresh
     optimiser states (a new learning rate) and, without pre-trained critics, fresh critics."""
@@ -78,7 +92,8 @@ def widen(pre: Pretrained, new_obs_dim: int, agent: REDQ, key) -> tuple[REDQStat
     actor = _widen_first(pre.actor, pre.obs_dim, extra)
     if jax.tree_util.tree_structure(actor) != jax.tree_util.tree_structure(fresh.actor) or any(
             a.shape != b.shape for a, b in zip(jax.tree_util.tree_leaves(actor), jax.tree_util.tree_leaves(fresh.actor))):
-        raise GuidedogInputError(pre.source, "the pre-trained actor's layer sizes differ from redq.actor_hidden")
+        check_actor_sizes(pre, agent.cfg.actor_hidden)
+        raise GuidedogInputError(pre.source, "the pre-trained actor's layers differ from the fine-tuning actor's")
     if pre.agent is not None:
         critic = _widen_first(pre.agent.critic, pre.obs_dim, extra)  # critic input = [obs, action]
         critic_t = _widen_first(pre.agent.critic_target, pre.obs_dim, extra)
