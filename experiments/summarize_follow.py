@@ -24,6 +24,8 @@ INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")
 
 
 def _cell(v) -> str:
+    if v is None or (isinstance(v, dict) and v.get("mean") is None):
+        return "n/a (no episode reached the feedback)"
     if isinstance(v, dict):
         return f"{v['mean']:.3f} +- {v.get('std', 0.0):.3f}"
     return f"{v:.3f}"
@@ -51,9 +53,10 @@ def main(argv=None) -> int:
     if cfg:
         lines += [f"Base policy: `{cfg.get('init', '?')}`; classifier: `{cfg.get('classifier', '') or 'none'}`.", ""]
     eps = res[names[0]]["follow"].get("episodes", "?")
+    reached = ", ".join(f"{n}: {res[n]['follow'].get('episodes_with_feedback', '?')}" for n in names)
     lines += [f"{eps} feedback episodes (1 s walking, then 4 s of one reactive feedback intent, DR off) and "
               f"{res[names[0]]['random_push'].get('episodes', '?')} random-push episodes per controller "
-              "(mjx_guidedog/follow_eval.py).", "",
+              f"(mjx_guidedog/follow_eval.py). Episodes still up when the feedback began: {reached}.", "",
               "| quantity | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for group, key, label in ROWS:
         lines.append(f"| {label} | " + " | ".join(_cell(res[n][group][key]) for n in names) + " |")
@@ -63,8 +66,8 @@ def main(argv=None) -> int:
         cells = []
         for n in names:
             f = res[n]["follow"]
-            cells.append(f"{f.get(it + '_episodes', 0)} ep; {f.get(it + '_force', float('nan')):.2f} N; "
-                         f"{f.get(it + '_along', float('nan')):+.3f}")
+            n_ep, force, along = f.get(it + "_episodes", 0), f.get(it + "_force"), f.get(it + "_along")
+            cells.append(f"{n_ep} ep" if force is None else f"{n_ep} ep; {force:.2f} N; {along:+.3f}")
         lines.append(f"| {it} | " + " | ".join(cells) + " |")
     out = a.out or a.run_dir / "follow_summary.md"
     out.write_text("\n".join(lines) + "\n")

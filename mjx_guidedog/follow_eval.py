@@ -87,7 +87,8 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
     return jax.jit(run)
 
 
-def follow_summary(per: dict) -> dict:
+def follow_summary(per: dict, steps: int) -> dict:
+    """Per-episode arrays of make_follow_eval -> summary; `steps` = the episodes' step limit."""
     per = {k: np.asarray(v) for k, v in per.items()}
     has = per["feedback_steps"] > 0
     out = {"episodes": int(len(has)), "episodes_with_feedback": int(has.sum())}
@@ -101,7 +102,7 @@ def follow_summary(per: dict) -> dict:
         out[f"{name}_along"] = float(per["along_command"][m].mean()) if m.any() else float("nan")
         out[f"{name}_force"] = float(per["force"][m].mean()) if m.any() else float("nan")
         out[f"{name}_episodes"] = int(m.sum())
-    out["fell_rate"] = float((per["episode_length"] < per["episode_length"].max()).mean())
+    out["fell_rate"] = float((per["episode_length"] < steps).mean())  # ended before the time limit
     return out
 
 
@@ -110,7 +111,7 @@ def evaluate_controller(env_cfg: EnvConfig, make_controller, episodes: int = 100
     """Both evaluations for one controller. make_controller(env) -> controller."""
     env_f = GuideDogEnv(follow_env_config(env_cfg, follow_steps), num_envs=episodes)
     follow = follow_summary(jax.device_get(make_follow_eval(env_f, make_controller(env_f), episodes, follow_steps)(
-        jax.random.PRNGKey(seed))))
+        jax.random.PRNGKey(seed))), follow_steps)
     push_cfg = eval_env_config(env_cfg, push_steps, "random", dr=False)
     env_p = GuideDogEnv(push_cfg, num_envs=episodes)
     ctrl = make_controller(env_p)

@@ -115,12 +115,24 @@ def test_follow_evaluation_measures_force_and_direction(base_policy):
     env = GuideDogEnv(follow_eval.follow_env_config(EnvConfig(), steps=60), num_envs=4)
     pol = policy.load(base_policy)
     per = jax.device_get(follow_eval.make_follow_eval(env, PolicyController(env, pol), 4, 60)(jax.random.PRNGKey(0)))
-    s = follow_eval.follow_summary(per)
+    s = follow_eval.follow_summary(per, 60)
     assert s["episodes"] == 4 and set(np.asarray(per["intent"]).tolist()) <= {0, 1, 2, 3}
     have = np.asarray(per["feedback_steps"]) > 0
     # a (random, untrained) policy does not follow: where feedback acted, the person felt a force
     assert np.all(np.asarray(per["force"])[have] > 0)
     assert json.loads(json.dumps(follow_eval.finite(s)))  # valid JSON
+    assert s["fell_rate"] == float(np.mean(np.asarray(per["episode_length"]) < 60))
+
+
+def test_follow_fall_rate_counts_against_the_time_limit():
+    from mjx_guidedog import follow_eval
+
+    per = {"feedback_steps": np.array([0, 5, 9]), "force": np.array([0.0, 3.0, 4.0]), "along_command": np.array([0.0, 0.1, -0.2]),
+           "followed": np.array([False, True, False]), "intent": np.array([0, 1, 2]), "episode_length": np.array([10, 20, 30])}
+    s = follow_eval.follow_summary(per, 60)
+    assert s["fell_rate"] == 1.0  # all three ended before 60 steps (the longest one too)
+    assert s["episodes_with_feedback"] == 2 and s["followed_rate"] == 0.5
+    assert follow_eval.follow_summary({**per, "episode_length": np.array([60, 60, 30])}, 60)["fell_rate"] == 1 / 3
 
 
 @pytest.mark.parametrize("stage,outputs", [("finetune", ("policy.msgpack", "agent.msgpack")),
