@@ -40,7 +40,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_tables as pt  # noqa: E402
 
-DEFAULT_POLICY = pt.HERE / "results" / "pretrain_gpu_h100" / "policy.msgpack"
+DEFAULT_POLICY = pt.HERE / "results" / "pretrain_gpu_h100_both_rsi" / "policy.msgpack"
 RENDER_UNAVAILABLE = 3
 TINY = {"frames": 4, "candidates": 2, "steps": 120, "width": 200, "height": 150,
         "out": pt.HERE / "results" / "filmstrip_tiny.png"}
