@@ -171,7 +171,9 @@ def main(argv=None):
             eval_cfg = dataclasses.replace(
                 ec, perturb=dataclasses.replace(ec.perturb, mode="none"),
                 dr=dataclasses.replace(ec.dr, enabled=False),
-                episode=dataclasses.replace(ec.episode, curriculum=False, max_steps=STEPS))
+                # reference state init is a training-time start distribution; the C loop (and
+                # evaluation) start from the settled default pose
+                episode=dataclasses.replace(ec.episode, curriculum=False, max_steps=STEPS, reference_init_prob=0.0))
             m = make_mjx_rollout(eval_cfg)[1](pol, 0.0)
         # at its done step (a fall or the time limit) the MJX state is already the auto-reset one:
         # compare positions before it
@@ -236,18 +238,20 @@ def main(argv=None):
                      f"{(x['dpos'].max() if x['n'] else 0.0):.3f} m; C distance {x['c']['distance']:.2f} m, "
                      f"mean forward speed {x['c']['mean_forward_speed']:.3f} m/s")
     nl = "\n"
+    trained_md = "".join(f"- **trained{i}**: `{c}` (`--checkpoint`), MJX in its own EnvConfig with perturbations, "
+                         "DR, curriculum and reference state init off, as the C loop runs it.\n"
+                         for i, c in enumerate(args.checkpoint))
     md = f"""# Deployment loop parity: C MuJoCo vs MJX
 
-Produced by `JAX_PLATFORMS=cpu python experiments/deploy_parity.py` on {cpu} ({os.cpu_count()} cores
+Produced by `JAX_PLATFORMS=cpu python experiments/deploy_parity.py{"".join(f" --checkpoint {c}" for c in args.checkpoint)}` on {cpu} ({os.cpu_count()} cores
 shared with other jobs), Python {platform.python_version()}, MuJoCo {mujoco.mj_versionString()} (C loop and the
 env's settle), mujoco-mjx {_version('mujoco-mjx')}, JAX {jax.__version__} (CPU, float32). Start phase 0, no
 perturbation, no domain randomisation, {STEPS} control steps (19.8 s), default EnvConfig; MJX = one env,
 jitted `lax.scan` of `env.step` with `Policy.act` of the same bundle, return summed up to and including
 the first `done`.
 
-Policies (all in the training bundle format, exported with `python -m mjx_guidedog.export`). There is
-no trained checkpoint in the repository yet, so:
-- **replay**: a hand-built actor that maps the observation's +1-step reference joints to the action
+Policies (all in the training bundle format, exported with `python -m mjx_guidedog.export`):
+{trained_md}- **replay**: a hand-built actor that maps the observation's +1-step reference joints to the action
   that targets them: the clip's open-loop replay written as the [512, 256] ReLU MLP + tanh (40-knot
   piecewise-linear tanh^-1 per joint; targets within 4e-5 rad of the reference). An open-loop pace is
   passively unstable (experiments/sim_dt_stability.md), so it falls after a few seconds.
