@@ -109,6 +109,11 @@ def follow_summary(per: dict, steps: int) -> dict:
 def evaluate_controller(env_cfg: EnvConfig, make_controller, episodes: int = 100, follow_steps: int = 165,
                         push_steps: int = 600, seed: int = 0) -> dict:
     """Both evaluations for one controller. make_controller(env) -> controller."""
+    import time
+
+    t0 = time.time()
+    print(f"follow evaluation: {episodes} feedback episodes x {follow_steps} steps, then {episodes} push "
+          f"episodes x {push_steps} steps (one compile each; minutes on a CPU)", flush=True)
     env_f = GuideDogEnv(follow_env_config(env_cfg, follow_steps), num_envs=episodes)
     follow = follow_summary(jax.device_get(make_follow_eval(env_f, make_controller(env_f), episodes, follow_steps)(
         jax.random.PRNGKey(seed))), follow_steps)
@@ -119,6 +124,7 @@ def evaluate_controller(env_cfg: EnvConfig, make_controller, episodes: int = 100
     per = jax.device_get(run(jax.random.PRNGKey(seed + 1)))
     push = summarize({"episode_return": per["episode_return"], "episode_length": per["episode_length"]})
     push["fell_rate"] = float((np.asarray(per["episode_length"]) < push_steps).mean())
+    print(f"follow evaluation done in {time.time() - t0:.0f} s", flush=True)
     return {"follow": follow, "random_push": push}
 
 
