@@ -51,7 +51,7 @@ def test_widened_policy_acts_like_the_pretrained_one(base_policy):
     for extra in (0.0, 0.9):  # whatever the classifier says, the widened net starts unchanged
         a1 = agent.act(st.actor, nz.normalize(norm, jnp.concatenate([obs, jnp.full((5, 1), extra)], 1)))
         np.testing.assert_allclose(a0, a1, atol=1e-6)
-    with pytest.raises(Exception, match="layer sizes"):
+    with pytest.raises(Exception, match="hidden layers"):
         pretrained.widen(pre, 161, REDQ(REDQConfig(actor_hidden=(64, 64)), 161, 12), jax.random.PRNGKey(1))
 
 
