@@ -154,6 +154,8 @@ def compose(imgs, times, fnorm, trace_t, trace_f, png: Path, title: str) -> None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from mjx_guidedog.metrics import save_figure
+
     n = len(imgs)
     aspect = imgs[0].shape[0] / imgs[0].shape[1]
     w = max(2.2 * n, 8.0)
@@ -175,11 +177,7 @@ def compose(imgs, times, fnorm, trace_t, trace_f, png: Path, title: str) -> None
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=4, loc="upper left")
     fig.suptitle(title, fontsize=9, y=1.0 + 0.3 / fig.get_size_inches()[1])
-    png.parent.mkdir(parents=True, exist_ok=True)
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png, bbox_inches="tight")
 
 
 def parse_args(argv=None):

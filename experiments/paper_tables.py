@@ -321,7 +321,7 @@ def plot_learning_curves(runs: dict, png: Path, title: str) -> dict:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from mjx_guidedog.metrics import read_jsonl
+    from mjx_guidedog.metrics import read_jsonl, save_figure
 
     keys = (("eval_return", "evaluation return (own training perturbation)"),
             ("train_episode_return", "training episode return"))
@@ -362,11 +362,7 @@ def plot_learning_curves(runs: dict, png: Path, title: str) -> dict:
             ax.legend(fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png)
     return curves
 
 

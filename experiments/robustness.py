@@ -126,6 +126,8 @@ def plot(results: dict, a, png: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from mjx_guidedog.metrics import save_figure
     import numpy as np
 
     colors = dict(zip(pt.VARIANTS, ("tab:gray", "tab:blue", "tab:orange", "tab:green")))
@@ -154,11 +156,7 @@ def plot(results: dict, a, png: Path) -> None:
     fig.suptitle(f"Robustness: {a.episodes} episodes x {a.steps} steps per point, mean over seeds, band +-1 std",
                  fontsize=10)
     fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png)
 
 
 def md_table(results: dict, sweep: str, scales, quantity: str, digits: int) -> str:

@@ -71,6 +71,19 @@ def read_jsonl(path: str | Path) -> list[dict]:
     return rows
 
 
+def save_figure(fig, png: str | Path, **savefig_kw) -> None:
+    """Write a matplotlib figure as PNG atomically (a temporary file renamed over the target, so a
+    reader never sees half a file) and close it."""
+    import matplotlib.pyplot as plt
+
+    png = Path(png)
+    png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = png.with_name(png.stem + ".tmp.png")
+    fig.savefig(tmp, **{"dpi": 110, **savefig_kw})
+    plt.close(fig)
+    tmp.replace(png)
+
+
 def plot_curves(jsonl: str | Path, png: str | Path, keys: Iterable[str], x: str = "env_steps",
                 title: str = "") -> None:
     """One panel per key against `x`; writes atomically."""
@@ -93,8 +106,4 @@ def plot_curves(jsonl: str | Path, png: str | Path, keys: Iterable[str], x: str 
     if title:
         axes[0, 0].set_title(title, fontsize=10)
     fig.tight_layout()
-    png = Path(png)
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png)

@@ -42,7 +42,7 @@ from ..agents import classifier as clf
 from ..config import to_dict
 from ..env.config import EnvConfig, RandomizationConfig
 from ..errors import GuidedogInputError
-from ..metrics import MetricsLogger
+from ..metrics import MetricsLogger, save_figure
 from . import backend_is_accelerator
 
 
@@ -322,10 +322,7 @@ def plot_confusion(results: dict, png: Path):
         ax.set_title(f"{split} ({name}): acc {m['accuracy']:.2%}", fontsize=9)
     fig.suptitle(f"LSTM classifier, window {results['window']} steps", fontsize=10)
     fig.tight_layout()
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png)
 
 
 def plot_window_sweep(sw: dict, png: Path, ctrl_dt: float, cycle_steps: float):
@@ -351,10 +348,7 @@ def plot_window_sweep(sw: dict, png: Path, ctrl_dt: float, cycle_steps: float):
     ax.legend(fontsize=8)
     ax.set_title("Perturbation classifier: accuracy vs window length (test = held-out people)", fontsize=9)
     fig.tight_layout()
-    tmp = png.with_name(png.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(png)
+    save_figure(fig, png)
 
 
 # ---------------------------------------------------------------------------------------- run
