@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", type=Path, default=None)
     p.add_argument("--devices", type=int, default=None,
                    help="local devices to split envs, replay buffer and minibatches over (default: all; "
-                        "pretrain/finetune; residual uses one)")
+                        "pretrain/finetune; residual refuses more than one)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--init", type=Path, default=None,
                    help="pre-trained run (finetune/residual) or policy to use (classifier)")
@@ -69,7 +69,7 @@ def resolve_config(args):
     if args.devices is not None:
         if args.devices < 0:
             raise GuidedogInputError("--devices", f"must be >= 0 (0 = all local devices), got {args.devices}")
-        if not hasattr(getattr(cfg, "train", None), "devices") or (args.stage == "residual" and args.devices > 1):
+        if not hasattr(getattr(cfg, "train", None), "devices"):
             raise GuidedogInputError("--devices", f"stage {args.stage} trains on one device")
         import jax
 

@@ -146,8 +146,6 @@ class ResidualTrainer:
     def __init__(self, cfg: ResidualConfig, pre: pretrained.Pretrained, cls_init: tuple | None):
         self.cfg, self.loop, self.env_cfg, self.redq_cfg = cfg, cfg.train, cfg.env, cfg.redq
         l = cfg.train
-        if l.devices > 1:  # its classifier windows and gated updates are not split over a mesh yet
-            raise GuidedogInputError("train.devices", f"the residual stage trains on one device, got {l.devices}")
         if pre.obs_dim != BASE_OBS_DIM:
             raise GuidedogInputError(pre.source, f"the base policy must read the {BASE_OBS_DIM}-D pre-training observation")
         self.pre = pre
@@ -346,6 +344,8 @@ def default_run_name(cfg) -> str:
 
 
 def check_inputs(cfg) -> None:
+    if cfg.train.devices > 1:  # its classifier windows and gated updates are not split over a mesh yet
+        raise GuidedogInputError("train.devices", f"the residual stage trains on one device, got {cfg.train.devices}")
     pretrained.load(cfg.init)
     if cfg.classifier:
         clf.load_classifier(cfg.classifier)
