@@ -6,7 +6,8 @@ Presets (the default is sized to the machine: "gpu" when JAX sees an accelerator
   cpu    about 10 minutes on 2 CPU cores: 32 envs, smaller networks (256, 256), 10 critics, 200k env
          steps; enough to rise above a random policy, not to walk.
   gpu    one GPU: 2048 envs, FT's network sizes (512, 256), 10 critics, 64 critic updates of batch
-         4096 per 16384 new transitions (sample reuse 16), 60M env steps (~15 min on an H100).
+         4096 per 16384 new transitions (sample reuse 16), half the episodes started in the reference
+         state, 60M env steps (~13 min on an H100; the random-push variant walks after ~35M, 7.4 min).
   smoke  seconds, for CI: tiny networks and budget.
 Domain randomisation (REFERENCE §7) is on in every preset except smoke, and the episode-length
 curriculum (50 -> 600 steps, cubic) runs over the first half of the budget.
@@ -40,8 +41,9 @@ class PretrainConfig:
         return None
 
 
-def _env(curriculum_env_steps: int, dr: bool = True) -> EnvConfig:
-    return EnvConfig(episode=EpisodeConfig(curriculum=True, curriculum_env_steps=curriculum_env_steps),
+def _env(curriculum_env_steps: int, dr: bool = True, reference_init_prob: float = 0.0) -> EnvConfig:
+    return EnvConfig(episode=EpisodeConfig(curriculum=True, curriculum_env_steps=curriculum_env_steps,
+                                           reference_init_prob=reference_init_prob),
                      dr=RandomizationConfig(enabled=dr))
 
 
@@ -54,9 +56,13 @@ PRESETS = {
                          initial_random_steps=10_000, replay_capacity=200_000, log_every=5, eval_every=100,
                          eval_episodes=16, eval_steps=600, checkpoint_every=50),
     ),
-    # The configuration of the H100 run in experiments/results/pretrain_gpu_h100 (sample reuse 16).
+    # The configuration of the H100 runs in experiments/results/pretrain_gpu_h100_{random,both}_rsi
+    # (sample reuse 16). Half the episodes start in the reference state (RSI): with the same settings
+    # and every episode from the default pose (FT's choice, experiments/results/pretrain_gpu_h100)
+    # the random-push variant still fell in 98% of its evaluation episodes after 8 min; with RSI 0.5
+    # it walks all 100 (7.4 min).
     "gpu": PretrainConfig(
-        env=_env(10_000_000),
+        env=_env(10_000_000, reference_init_prob=0.5),
         redq=REDQConfig(batch_size=4096, critic_updates_per_actor_update=4),
         train=LoopConfig(total_env_steps=60_000_000, num_envs=2048, steps_per_iter=8, critic_updates_per_iter=64,
                          initial_random_steps=100_000, replay_capacity=2_000_000, log_every=10, eval_every=200,
