@@ -17,6 +17,7 @@ if [ $LEFT -gt 60 ]; then
     --gain-scales 0 1 2 3 --push-scales 0 1 2 3 > /tmp/robustness.log 2>&1
   echo "robustness exit $? at ${SECONDS}s" >> /tmp/robustness.log
 fi
+touch /tmp/robustness.log  # tar below needs it even when there was no time for robustness
 cd /tmp && tar czf $OUT/paper_tables_gpu.tgz pt_out paper_tables.log robustness.log pt_runs/logs \
   $(ls -d pt_runs/pretrain-*/{config.json,metrics.jsonl,final_eval.json,policy.msgpack} 2>/dev/null)
 tail -5 /tmp/paper_tables.log; cat /tmp/pt_out/table2.md 2>/dev/null | grep "^|"
