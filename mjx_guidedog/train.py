@@ -11,6 +11,10 @@
     --set key=value      dotted config overrides, repeatable (e.g. --set redq.batch_size=1024)
     --init PATH          the pre-trained run a fine-tuning stage starts from
     --classifier PATH    a trained classifier.msgpack (finetune input, residual starting point)
+    --devices N          local devices to split the training over (default: all)
+    --coordinator HOST:PORT|auto, --num-processes N, --process-id I
+                         several processes / hosts (jax.distributed; see mjx_guidedog/distributed.py):
+                         every process runs the same command with its own --process-id
     --allow-config-change  continue a workdir whose saved config differs
     --print-config       print the resolved config and exit
 
@@ -27,6 +31,7 @@ import sys
 from pathlib import Path
 
 from . import config as config_lib
+from . import distributed
 from .errors import GuidedogInputError, cli_main
 from .stages import check_env_inputs, prepare_run_dir
 
@@ -49,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices", type=int, default=None,
                    help="local devices to split envs, replay buffer and minibatches over (default: all; "
                         "pretrain/finetune; residual refuses more than one)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT|auto",
+                   help="join a multi-process JAX cluster (process 0 serves HOST:PORT; auto: SLURM/MPI detection)")
+    p.add_argument("--num-processes", type=int, default=None)
+    p.add_argument("--process-id", type=int, default=None)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--init", type=Path, default=None,
                    help="pre-trained run (finetune/residual) or policy to use (classifier)")
@@ -100,7 +109,10 @@ def main(argv=None) -> int:
     _enable_compile_cache()
     if args.steps is not None and args.steps <= 0:
         raise GuidedogInputError("--steps", f"must be a positive number of env steps, got {args.steps}")
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     mod, cfg = resolve_config(args)
+    if distributed.process_count() > 1 and not hasattr(getattr(cfg, "train", None), "devices"):
+        raise GuidedogInputError("--coordinator", f"stage {args.stage} trains in one process")
     if args.print_config:
         print(json.dumps(config_lib.to_dict(cfg), indent=2, sort_keys=True))
         return 0
@@ -109,7 +121,17 @@ def main(argv=None) -> int:
     if hasattr(mod, "check_inputs"):
         mod.check_inputs(cfg)
     run_dir = args.workdir or Path("runs") / mod.default_run_name(cfg)
-    prepare_run_dir(run_dir, cfg, args.allow_config_change)
+    if distributed.process_count() > 1:
+        # every process checks the workdir before any writes (so a refusal stops them all alike),
+        # then process 0 writes it and the others wait for that
+        distributed.barrier("run_dir_check")
+        prepare_run_dir(run_dir, cfg, args.allow_config_change, write=False)
+        distributed.barrier("run_dir_checked")
+        if distributed.is_primary():
+            prepare_run_dir(run_dir, cfg, args.allow_config_change)
+        distributed.barrier("run_dir_ready")
+    else:
+        prepare_run_dir(run_dir, cfg, args.allow_config_change)
     return mod.run(cfg, run_dir)
 
 

@@ -105,7 +105,9 @@ class GuideDogEnv(Env):
         model.opt.timestep = cc.sim_dt
         self.mj_model = model
         self.spec = spec = robot.robot_spec(model, cfg.model_file or None)
-        self.mx = mjx.put_model(model)
+        # this process's first device (MJX's default, jax.devices()[0], is process 0's under
+        # jax.distributed: a constant other hosts could not read)
+        self.mx = mjx.put_model(model, device=jax.local_devices()[0])
         self.ctrl_dt = cc.ctrl_dt
         self.n_substeps = cc.n_substeps
         if clip is None:
@@ -164,7 +166,7 @@ class GuideDogEnv(Env):
         self.init_qpos = d.qpos.astype(np.float32).copy()
         self.init_torque = np.clip(robot.KP * (robot.DEFAULT_POSE - d.qpos[spec.qpos_adr]),
                                    -robot.TORQUE_LIMIT, robot.TORQUE_LIMIT).astype(np.float32)
-        self.data0 = mjx.put_data(m, d)
+        self.data0 = mjx.put_data(m, d, device=jax.local_devices()[0])
 
     @property
     def observation_size(self) -> int:

@@ -39,8 +39,9 @@ def check_env_inputs(env_cfg) -> None:
         load_bank(env_cfg.perturb.gait_split, dt=env_cfg.control.ctrl_dt)
 
 
-def prepare_run_dir(run_dir: Path, cfg, allow_config_change: bool) -> bool:
+def prepare_run_dir(run_dir: Path, cfg, allow_config_change: bool, write: bool = True) -> bool:
     """Create run_dir with config.json, or check an existing one. Returns True when resuming.
+    write=False only checks (the same refusals, nothing written).
 
     A workdir whose saved config differs from this run's is refused (one line listing what
     differs) unless `allow_config_change`; then the new config replaces the old one and training
@@ -57,11 +58,13 @@ def prepare_run_dir(run_dir: Path, cfg, allow_config_change: bool) -> bool:
             shown = "; ".join(changes[:4]) + (f"; ... ({len(changes)} in all)" if len(changes) > 4 else "")
             raise GuidedogInputError(run_dir, f"workdir holds a run with a different config ({shown}); "
                                      "use another --workdir, or --allow-config-change to continue it")
-        if changes:
+        if changes and write:
             config_lib.save_json(cfg, cfg_path)
         return True
     if run_dir.exists() and any(run_dir.iterdir()):
         raise GuidedogInputError(run_dir, "workdir exists, is not empty and holds no config.json")
+    if not write:
+        return False
     run_dir.mkdir(parents=True, exist_ok=True)
     config_lib.save_json(cfg, cfg_path)
     return False

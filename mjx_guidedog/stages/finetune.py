@@ -118,7 +118,7 @@ def run(cfg: FinetuneConfig, run_dir: Path) -> int:
     meta = policy_meta("finetune", cfg.env, cfg.redq, trainer.obs_dim, trainer.act_dim)
     rc = train(trainer, run_dir, cfg.seed, meta, init_state=lambda k: trainer.init(k, agent_state, norm),
                desc="finetune")
-    if rc == 0 and cfg.follow_episodes > 0:
+    if rc == 0 and cfg.follow_episodes > 0 and jax.process_index() == 0:  # process 0 of several writes it
         write_follow_report(cfg, run_dir, pre, hook)
     return rc
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import signal
 import time
 from pathlib import Path
@@ -33,6 +34,7 @@ import numpy as np
 
 from .. import checkpoint as ckpt
 from .. import config as config_lib
+from .. import distributed
 from ..agents import normalizer as nz
 from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
@@ -109,8 +111,9 @@ class OffPolicyTrainer:
             raise ValueError(f"train.critic_updates_per_iter ({loop.critic_updates_per_iter}) must be a "
                              f"multiple of redq.critic_updates_per_actor_update ({G})")
         self.env_cfg, self.redq_cfg, self.loop = env_cfg, redq_cfg, loop
-        self.n_dev = resolve_devices(loop.devices)
-        n = self.n_dev
+        # per process; with several processes (jax.distributed) the mesh spans all of them
+        self.n_local = resolve_devices(loop.devices)
+        self.n_dev = n = self.n_local * jax.process_count()
         if loop.num_envs % n or redq_cfg.batch_size % n:
             raise ValueError(f"train.num_envs ({loop.num_envs}) and redq.batch_size ({redq_cfg.batch_size}) must be "
                              f"multiples of the {n} devices (train.devices)")
@@ -122,7 +125,7 @@ class OffPolicyTrainer:
         self.agent = REDQ(redq_cfg, self.obs_dim, self.act_dim, axis_name=self.axis)
         self.num_actor_updates = loop.critic_updates_per_iter // G
         self.sample_reuse = loop.critic_updates_per_iter * redq_cfg.batch_size / loop.insert_size
-        self.mesh = jax.sharding.Mesh(np.array(jax.devices()[:n]), ("d",)) if n > 1 else None
+        self.mesh = jax.sharding.Mesh(np.array(distributed.mesh_devices(self.n_local)), ("d",)) if n > 1 else None
         self.collect_random = self._compile(lambda ts: self._iterate(ts, random=True, learn=False))
         self.iterate = self._compile(lambda ts: self._iterate(ts, random=False, learn=True))
         self._evaluator = None
@@ -139,9 +142,13 @@ class OffPolicyTrainer:
                           key=P(), env_steps=P(), updates=P(), cls_carry=split(ts.cls_carry))
 
     def place(self, ts: TrainState) -> TrainState:
-        """Put a (host or single-device) TrainState on the mesh with its shardings."""
+        """Put a (host or single-device) TrainState on the mesh with its shardings. With several
+        processes every one passes the same values (same seed, or the same checkpoint) and keeps
+        the shards of its own devices."""
         if self.mesh is None:
             return ts
+        if jax.process_count() > 1:  # host copies: a global device_put takes them, not local-device arrays
+            ts = jax.tree_util.tree_map(np.asarray, ts)
         shard = jax.tree_util.tree_map(lambda spec: jax.sharding.NamedSharding(self.mesh, spec), self.specs(ts),
                                        is_leaf=lambda x: isinstance(x, jax.sharding.PartitionSpec))
         return jax.device_put(ts, shard)
@@ -317,7 +324,8 @@ def _leaves(ts: TrainState, with_buffer: bool):
 
 def save_checkpoint(mgr, trainer: OffPolicyTrainer, ts: TrainState, iteration: int, wall: float):
     with_buf = trainer.loop.checkpoint_buffer
-    state = {"leaves": _leaves(ts, with_buf), **trainer.checkpoint_extras(ts)}
+    # host copies on every process (multi-host shards all-gathered); orbax writes them once
+    state = distributed.to_host({"leaves": _leaves(ts, with_buf), **trainer.checkpoint_extras(ts)})
     meta = {"iteration": iteration, "env_steps": int(ts.env_steps), "updates": int(ts.updates),
             "wall_time_s": wall, "with_buffer": with_buf}
     ckpt.save(mgr, iteration, state, meta)
@@ -370,7 +378,8 @@ def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
             ts = trainer.place(ts)
         iteration, wall0 = meta["iteration"], meta.get("wall_time_s", 0.0)
         print(f"resuming {run_dir} from iteration {iteration} ({meta['env_steps']} env steps)", flush=True)
-    log = MetricsLogger(run_dir, resume_step=iteration if iteration else None)
+    primary = distributed.is_primary()  # with several processes only process 0 writes files / shows progress
+    log = MetricsLogger(run_dir, resume_step=iteration if iteration else None) if primary else _NoLog()
     stop = {"flag": False}
 
     def on_signal(signum, frame):
@@ -378,7 +387,8 @@ def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
         print(f"\nsignal {signum}: saving a checkpoint and stopping after this iteration", flush=True)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    bar = Progress(l.total_env_steps, unit="env steps", desc=desc, initial=int(ts.env_steps))
+    bar = Progress(l.total_env_steps, unit="env steps", desc=desc, initial=int(ts.env_steps),
+                   stream=None if primary else open(os.devnull, "w"))
     t_start = time.time() - wall0
     acc: dict[str, float] = {}
     n_acc = 0
@@ -386,9 +396,13 @@ def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
     try:
         if iteration == 0 and int(ts.env_steps) == 0:
             rnd = trainer.evaluate_random(jax.random.fold_in(k_eval, 10**6))
-            (run_dir / "random_policy_eval.json").write_text(json.dumps(rnd, indent=2))
-        while (int(ts.env_steps) < l.total_env_steps and not stop["flag"]
-               and not (l.max_wall_s and time.time() - t_start >= l.max_wall_s)):
+            if primary:
+                (run_dir / "random_policy_eval.json").write_text(json.dumps(rnd, indent=2))
+        def should_stop() -> bool:  # every process must stop after the same iteration
+            local = stop["flag"] or bool(l.max_wall_s and time.time() - t_start >= l.max_wall_s)
+            return distributed.any_process(local)
+
+        while int(ts.env_steps) < l.total_env_steps and not should_stop():
             learning = int(ts.env_steps) >= l.initial_random_steps
             ts, m = (trainer.iterate if learning else trainer.collect_random)(ts)
             iteration += 1
@@ -418,11 +432,12 @@ def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
             bar.update(l.insert_size)
             if iteration % l.checkpoint_every == 0:
                 save_checkpoint(mgr, trainer, ts, iteration, time.time() - t_start)
-        interrupted = stop["flag"]
+        interrupted = distributed.any_process(stop["flag"])
         save_checkpoint(mgr, trainer, ts, iteration, time.time() - t_start)
         bar.close()
         if not interrupted:
             final = trainer.evaluate(ts, jax.random.fold_in(k_eval, 10**7))
+        if not interrupted and primary:
             log.write(iteration, {"env_steps": int(ts.env_steps), "updates": int(ts.updates),
                                   "wall_time_s": time.time() - t_start, **_eval_row(final)})
             (run_dir / "final_eval.json").write_text(json.dumps(
@@ -431,6 +446,9 @@ def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
             meta = {**stage_meta, "env_steps": int(ts.env_steps), "updates": int(ts.updates)}
             trainer.save_final(ts, run_dir, meta)
         log.close()
+        distributed.barrier("train_end")  # the others leave once the final files are written
+        if not primary:
+            return 130 if interrupted else 0
         plot_curves(run_dir / "metrics.jsonl", run_dir / "learning_curve.png", CURVE_KEYS,
                     title=f"{desc}: {run_dir.name}")
         print(f"{'interrupted; saved' if interrupted else 'done'}: {run_dir} ({int(ts.env_steps)} env steps, "
@@ -439,6 +457,16 @@ def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+class _NoLog:
+    """The metrics logger of a non-primary process."""
+
+    def write(self, step, values):
+        pass
+
+    def close(self):
+        pass
 
 
 def _eval_row(ev: dict) -> dict:

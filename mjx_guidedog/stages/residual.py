@@ -346,6 +346,8 @@ def default_run_name(cfg) -> str:
 def check_inputs(cfg) -> None:
     if cfg.train.devices > 1:  # its classifier windows and gated updates are not split over a mesh yet
         raise GuidedogInputError("train.devices", f"the residual stage trains on one device, got {cfg.train.devices}")
+    if jax.process_count() > 1:
+        raise GuidedogInputError("--coordinator", "the residual stage trains in one process")
     pretrained.load(cfg.init)
     if cfg.classifier:
         clf.load_classifier(cfg.classifier)
