@@ -11,10 +11,16 @@ split over the global mesh and gradients averaged across hosts by the same shard
 one host. Process 0 (the primary) writes the run directory (config, metrics, TensorBoard,
 final policy, plots, progress bar); checkpoints gather the sharded state to every host and orbax
 writes it once. On CPU the cross-process collectives go through gloo.
+
+Gloo gives a process 30 s to join a collective the others have entered (not configurable), so a
+host still compiling or evaluating would fail the job: every collective here is entered right
+after a coordination-service barrier (`barrier`, minutes of patience), and the trainer compiles its
+sharded iteration ahead of time and meets the others at a barrier before running it.
 """
 
 from __future__ import annotations
 
+import itertools
 import re
 
 import jax
@@ -90,10 +96,23 @@ def to_host(tree):
         return jax.tree_util.tree_map(np.asarray, tree)
     from jax.experimental import multihost_utils
 
+    barrier("to_host")
+
     def get(x):
         if isinstance(x, jax.Array) and not x.is_fully_addressable and not x.is_fully_replicated:
             return np.asarray(multihost_utils.process_allgather(x, tiled=True))
         return np.asarray(x)
+
+    return jax.tree_util.tree_map(get, tree)
+
+
+def local_copy(tree):
+    """This process's own copy of replicated mesh arrays (a single-device array each), for code
+    that runs on one device and closes over them (an evaluation); other leaves unchanged."""
+    def get(x):
+        if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1 and x.is_fully_replicated:
+            return x.addressable_data(0)
+        return x
 
     return jax.tree_util.tree_map(get, tree)
 
@@ -104,12 +123,18 @@ def any_process(flag: bool) -> bool:
         return bool(flag)
     from jax.experimental import multihost_utils
 
+    barrier("any_process")
     return bool(np.any(multihost_utils.process_allgather(np.int32(bool(flag)))))
 
 
-def barrier(name: str) -> None:
-    """Wait until every process gets here (no-op in one process)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
+_BARRIER_IDS = itertools.count()  # every process passes the same barriers in the same order
 
-        multihost_utils.sync_global_devices(name)
+
+def barrier(name: str, timeout_s: float = 1800.0) -> None:
+    """Wait until every process gets here (no-op in one process). The coordination service's
+    barrier, not a device collective: it waits as long as `timeout_s` for a slow host."""
+    if jax.process_count() > 1:
+        from jax._src import distributed as jax_distributed
+
+        jax_distributed.global_state.client.wait_at_barrier(f"mjx_guidedog/{name}/{next(_BARRIER_IDS)}",
+                                                            int(timeout_s * 1000))
