@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", type=Path, default=None)
     p.add_argument("--devices", type=int, default=None,
                    help="local devices to split envs, replay buffer and minibatches over (default: all; "
-                        "pretrain/finetune; residual refuses more than one)")
+                        "the REDQ stages: pretrain, finetune, residual)")
     p.add_argument("--coordinator", default=None, metavar="HOST:PORT|auto",
                    help="join a multi-process JAX cluster (process 0 serves HOST:PORT; auto: SLURM/MPI detection)")
     p.add_argument("--num-processes", type=int, default=None)

@@ -39,3 +39,16 @@ def test_sharded_update_equals_single_device_on_the_same_batch(report, sfx):
     assert report["update_moved" + sfx] > 1e-4  # the update did something
     assert report["update_actor" + sfx] < 1e-5 and report["update_critic" + sfx] < 1e-5
     assert report["update_alpha" + sfx] < 1e-6 and report["update_loss" + sfx] < 1e-5
+
+
+def test_residual_stage_collects_the_same_on_four_devices(report):
+    assert "NamedSharding" in report["res_env_sharding"]
+    assert report["res_env_qpos"] < 1e-5 and report["res_buffer"] < 1e-5
+    assert report["res_windows"] < 1e-5  # the labelled torque windows the classifier learns from
+    assert report["res_normalizer"] < 1e-4 and report["res_metric_force"] < 1e-4
+
+
+def test_residual_sharded_update_keeps_replicas_identical_and_matches_the_classifier_loss(report):
+    assert report["res_replicas"] == 0.0
+    assert report["res_cls_moved"] > 1e-6
+    assert report["res_cls_loss"] < 1e-5 and report["res_cls_params"] < 1e-5

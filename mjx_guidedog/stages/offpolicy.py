@@ -96,53 +96,28 @@ class TrainState:
     cls_carry: object = None  # streaming classifier state (finetune with a classifier), else None
 
 
-class OffPolicyTrainer:
-    """Builds the jitted iteration functions for one (env config, REDQ config, loop config)."""
+class MeshParallel:
+    """Data parallelism shared by the REDQ trainers: a 1-D device mesh ("d") over `train.devices`
+    local devices of every process; per-env and per-transition state split along its leading axis
+    (the trainer's `specs`), the iteration run under shard_map; with one device, plain jit."""
 
-    def __init__(self, env_cfg: EnvConfig, redq_cfg: REDQConfig, loop: LoopConfig, classifier=None):
-        """classifier: optional (params, meta) of a trained perturbation classifier (frozen): its
-        streaming output P(human force) is written into each observation's classifier slot
-        (env_cfg.obs.classifier_input must be on)."""
-        if classifier is not None and not env_cfg.obs.classifier_input:
-            raise ValueError("a classifier needs env.obs.classifier_input = true")
-        self.classifier = classifier
-        G = redq_cfg.critic_updates_per_actor_update
-        if loop.critic_updates_per_iter % G:
-            raise ValueError(f"train.critic_updates_per_iter ({loop.critic_updates_per_iter}) must be a "
-                             f"multiple of redq.critic_updates_per_actor_update ({G})")
-        self.env_cfg, self.redq_cfg, self.loop = env_cfg, redq_cfg, loop
+    def _init_mesh(self, devices: int, num_envs: int, divisible: dict[str, int]) -> None:
         # per process; with several processes (jax.distributed) the mesh spans all of them
-        self.n_local = resolve_devices(loop.devices)
+        self.n_local = resolve_devices(devices)
         self.n_dev = n = self.n_local * jax.process_count()
-        if loop.num_envs % n or redq_cfg.batch_size % n:
-            raise ValueError(f"train.num_envs ({loop.num_envs}) and redq.batch_size ({redq_cfg.batch_size}) must be "
-                             f"multiples of the {n} devices (train.devices)")
-        self.local_envs, self.local_batch = loop.num_envs // n, redq_cfg.batch_size // n
+        sizes = {"train.num_envs": num_envs, **divisible}
+        if any(v % n for v in sizes.values()):
+            raise ValueError(" and ".join(f"{k} ({v})" for k, v in sizes.items())
+                             + f" must be multiples of the {n} devices (train.devices)")
+        self.local_envs = num_envs // n
         self.axis = "d" if n > 1 else None
-        self.env = GuideDogEnv(env_cfg, num_envs=loop.num_envs)
-        self.batched = BatchedEnv(self.env, loop.num_envs)
-        self.obs_dim, self.act_dim = self.env.observation_size, self.env.action_size
-        self.agent = REDQ(redq_cfg, self.obs_dim, self.act_dim, axis_name=self.axis)
-        self.num_actor_updates = loop.critic_updates_per_iter // G
-        self.sample_reuse = loop.critic_updates_per_iter * redq_cfg.batch_size / loop.insert_size
         self.mesh = jax.sharding.Mesh(np.array(distributed.mesh_devices(self.n_local)), ("d",)) if n > 1 else None
-        self.collect_random = self._compile(lambda ts: self._iterate(ts, random=True, learn=False))
-        self.iterate = self._compile(lambda ts: self._iterate(ts, random=False, learn=True))
-        self._evaluator = None
 
-    # --------------------------------------------------------------------- data parallelism
-    def specs(self, ts: TrainState):
-        """PartitionSpecs of a TrainState: per-env and per-transition arrays split over the
-        devices along their leading axis, everything else (networks, counters, key) replicated."""
-        P = jax.sharding.PartitionSpec
-        rep = lambda t: jax.tree_util.tree_map(lambda _: P(), t)
-        split = lambda t: jax.tree_util.tree_map(lambda _: P("d"), t)
-        return TrainState(agent=rep(ts.agent), norm=rep(ts.norm), env=split(ts.env),
-                          buffer=replay.Buffer(data=split(ts.buffer.data), ptr=P(), size=P()),
-                          key=P(), env_steps=P(), updates=P(), cls_carry=split(ts.cls_carry))
+    def specs(self, ts):
+        raise NotImplementedError
 
-    def place(self, ts: TrainState) -> TrainState:
-        """Put a (host or single-device) TrainState on the mesh with its shardings. With several
+    def place(self, ts):
+        """Put a (host or single-device) state on the mesh with its shardings. With several
         processes every one passes the same values (same seed, or the same checkpoint) and keeps
         the shards of its own devices."""
         if self.mesh is None:
@@ -160,12 +135,76 @@ class OffPolicyTrainer:
 
         def run(ts):
             if "f" not in cache:
+                P = jax.sharding.PartitionSpec
                 specs = self.specs(ts)
-                cache["f"] = jax.jit(jax.shard_map(fn, mesh=self.mesh, in_specs=(specs,), out_specs=(specs, jax.sharding.PartitionSpec()),
-                                                   check_vma=False), donate_argnums=0)
+                named = jax.tree_util.tree_map(lambda s: jax.sharding.NamedSharding(self.mesh, s), (specs, P()),
+                                               is_leaf=lambda x: isinstance(x, P))
+                # out_shardings: the next call's inputs carry exactly these (zero-size arrays too,
+                # which XLA would otherwise hand back replicated), so the compiled program is reused
+                f = jax.jit(jax.shard_map(fn, mesh=self.mesh, in_specs=(specs,), out_specs=(specs, P()), check_vma=False),
+                            donate_argnums=0, out_shardings=named)
+                if jax.process_count() > 1:  # compile here (jit reuses it), then start together (distributed.py)
+                    f.lower(ts).compile()
+                    distributed.barrier("compiled")
+                cache["f"] = f
             return cache["f"](ts)
 
         return run
+
+    def _env_ids(self):
+        """Global indices of this device's envs (all envs on one device)."""
+        base = jax.lax.axis_index(self.axis) * self.local_envs if self.axis else 0
+        return base + jnp.arange(self.local_envs)
+
+    def _tot(self, x):
+        """Sum over the devices (identity on one)."""
+        return jax.lax.psum(x, self.axis) if self.axis else x
+
+    def _avg(self, x):
+        return jax.lax.pmean(x, self.axis) if self.axis else x
+
+    def _device_key(self, k):
+        """A different key per device (each draws its own slice of a minibatch)."""
+        return jax.random.fold_in(k, jax.lax.axis_index(self.axis)) if self.axis else k
+
+
+class OffPolicyTrainer(MeshParallel):
+    """Builds the jitted iteration functions for one (env config, REDQ config, loop config)."""
+
+    def __init__(self, env_cfg: EnvConfig, redq_cfg: REDQConfig, loop: LoopConfig, classifier=None):
+        """classifier: optional (params, meta) of a trained perturbation classifier (frozen): its
+        streaming output P(human force) is written into each observation's classifier slot
+        (env_cfg.obs.classifier_input must be on)."""
+        if classifier is not None and not env_cfg.obs.classifier_input:
+            raise ValueError("a classifier needs env.obs.classifier_input = true")
+        self.classifier = classifier
+        G = redq_cfg.critic_updates_per_actor_update
+        if loop.critic_updates_per_iter % G:
+            raise ValueError(f"train.critic_updates_per_iter ({loop.critic_updates_per_iter}) must be a "
+                             f"multiple of redq.critic_updates_per_actor_update ({G})")
+        self.env_cfg, self.redq_cfg, self.loop = env_cfg, redq_cfg, loop
+        self._init_mesh(loop.devices, loop.num_envs, {"redq.batch_size": redq_cfg.batch_size})
+        self.local_batch = redq_cfg.batch_size // self.n_dev
+        self.env = GuideDogEnv(env_cfg, num_envs=loop.num_envs)
+        self.batched = BatchedEnv(self.env, loop.num_envs)
+        self.obs_dim, self.act_dim = self.env.observation_size, self.env.action_size
+        self.agent = REDQ(redq_cfg, self.obs_dim, self.act_dim, axis_name=self.axis)
+        self.num_actor_updates = loop.critic_updates_per_iter // G
+        self.sample_reuse = loop.critic_updates_per_iter * redq_cfg.batch_size / loop.insert_size
+        self.collect_random = self._compile(lambda ts: self._iterate(ts, random=True, learn=False))
+        self.iterate = self._compile(lambda ts: self._iterate(ts, random=False, learn=True))
+        self._evaluator = None
+
+    # --------------------------------------------------------------------- data parallelism
+    def specs(self, ts: TrainState):
+        """PartitionSpecs of a TrainState: per-env and per-transition arrays split over the
+        devices along their leading axis, everything else (networks, counters, key) replicated."""
+        P = jax.sharding.PartitionSpec
+        rep = lambda t: jax.tree_util.tree_map(lambda _: P(), t)
+        split = lambda t: jax.tree_util.tree_map(lambda _: P("d"), t)
+        return TrainState(agent=rep(ts.agent), norm=rep(ts.norm), env=split(ts.env),
+                          buffer=replay.Buffer(data=split(ts.buffer.data), ptr=P(), size=P()),
+                          key=P(), env_steps=P(), updates=P(), cls_carry=split(ts.cls_carry))
 
     # ------------------------------------------------------------------------------ state
     def init(self, key, agent_state: REDQState | None = None, norm: nz.NormState | None = None) -> TrainState:
@@ -192,11 +231,6 @@ class OffPolicyTrainer:
 
         params, meta = self.classifier
         return clf.stream_init(params, window=meta.get("window"), batch_shape=(self.loop.num_envs,))
-
-    def _env_ids(self):
-        """Global indices of this device's envs (all envs on one device)."""
-        base = jax.lax.axis_index(self.axis) * self.local_envs if self.axis else 0
-        return base + jnp.arange(self.local_envs)
 
     def _cls_step(self, carry, state):
         """Stream the classifier on the step just taken and write P(human) into the observations."""
@@ -241,8 +275,7 @@ class OffPolicyTrainer:
         flat = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:]), trs)
         norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze), self.axis)
         buffer = replay.insert(ts.buffer, flat)
-        tot = (lambda x: jax.lax.psum(x, self.axis)) if self.axis else (lambda x: x)
-        avg = (lambda x: jax.lax.pmean(x, self.axis)) if self.axis else (lambda x: x)
+        tot, avg = self._tot, self._avg
         metrics = {
             "reward": avg(jnp.mean(ms["reward"])), "episodes": tot(jnp.sum(ms["done"])), "falls": tot(jnp.sum(ms["fell"])),
             "ep_return_sum": tot(jnp.sum(ms["ep_return_sum"])), "ep_length_sum": tot(jnp.sum(ms["ep_length_sum"])),
@@ -251,9 +284,8 @@ class OffPolicyTrainer:
         agent_state, updates = ts.agent, ts.updates
         if learn and self.num_actor_updates > 0:
             def sample(k):
-                if self.axis:  # each device draws its slice of the minibatch from its shard
-                    k = jax.random.fold_in(k, jax.lax.axis_index(self.axis))
-                b = replay.sample(buffer, k, self.local_batch)
+                # each device draws its slice of the minibatch from its shard
+                b = replay.sample(buffer, self._device_key(k), self.local_batch)
                 return b._replace(obs=nz.normalize(norm, b.obs), next_obs=nz.normalize(norm, b.next_obs))
 
             agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates)

@@ -37,7 +37,7 @@ import numpy as np
 
 from .. import checkpoint as ckpt
 from .. import config as config_lib
-from .. import follow_eval
+from .. import distributed, follow_eval
 from ..agents import classifier as clf
 from ..agents import normalizer as nz
 from ..agents import replay
@@ -48,7 +48,7 @@ from ..env.guidedog import BASE_OBS_DIM
 from ..errors import GuidedogInputError
 from ..evaluation import eval_env_config, summarize
 from . import backend_is_accelerator, pretrained
-from .offpolicy import LoopConfig, train
+from .offpolicy import LoopConfig, MeshParallel, train
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,8 +140,10 @@ class ResidualState:
     updates: jax.Array
 
 
-class ResidualTrainer:
-    """Same interface as OffPolicyTrainer for stages/offpolicy.train."""
+class ResidualTrainer(MeshParallel):
+    """Same interface as OffPolicyTrainer for stages/offpolicy.train, and the same data parallelism
+    (`train.devices`, several processes): envs, replay buffer, the per-env torque rings and the
+    labelled-window ring are split over the mesh; REDQ and classifier gradients are averaged."""
 
     def __init__(self, cfg: ResidualConfig, pre: pretrained.Pretrained, cls_init: tuple | None):
         self.cfg, self.loop, self.env_cfg, self.redq_cfg = cfg, cfg.train, cfg.env, cfg.redq
@@ -149,21 +151,37 @@ class ResidualTrainer:
         if pre.obs_dim != BASE_OBS_DIM:
             raise GuidedogInputError(pre.source, f"the base policy must read the {BASE_OBS_DIM}-D pre-training observation")
         self.pre = pre
+        self._init_mesh(l.devices, l.num_envs, {"redq.batch_size": cfg.redq.batch_size,
+                                                "classifier_batch": cfg.classifier_batch,
+                                                "window_capacity": cfg.window_capacity})
+        self.local_batch = cfg.redq.batch_size // self.n_dev
+        self.local_cls_batch = cfg.classifier_batch // self.n_dev
         self.env = GuideDogEnv(cfg.env, num_envs=l.num_envs)
         self.batched = BatchedEnv(self.env, l.num_envs)
         self.base_actor, self.base_norm = pre.actor, pre.norm
         feat_dim = nets_hidden_last(pre.actor)
         self.res_obs_dim = 12 + feat_dim + 1
         self.act_dim = 12
-        self.agent = REDQ(cfg.redq, self.res_obs_dim, self.act_dim)
+        self.agent = REDQ(cfg.redq, self.res_obs_dim, self.act_dim, axis_name=self.axis)
         self.cls_params0, meta = cls_init if cls_init else (None, {})
         self.window = int(meta.get("window") or cfg.classifier_window)
         self.features = tuple(meta.get("features", ("torque",)))
         self.feat_dim = sum(clf.FEATURE_DIMS[f] for f in self.features)
         self.num_actor_updates = l.critic_updates_per_iter // cfg.redq.critic_updates_per_actor_update
         self.sample_reuse = l.critic_updates_per_iter * cfg.redq.batch_size / l.insert_size
-        self.collect_random = jax.jit(lambda ts: self._iterate(ts, random=True, learn=False), donate_argnums=0)
-        self.iterate = jax.jit(lambda ts: self._iterate(ts, random=False, learn=True), donate_argnums=0)
+        self.collect_random = self._compile(lambda ts: self._iterate(ts, random=True, learn=False))
+        self.iterate = self._compile(lambda ts: self._iterate(ts, random=False, learn=True))
+
+    def specs(self, ts: ResidualState):
+        """Per-env / per-transition / per-window arrays split over the devices, the rest replicated."""
+        P = jax.sharding.PartitionSpec
+        rep = lambda t: jax.tree_util.tree_map(lambda _: P(), t)
+        split = lambda t: jax.tree_util.tree_map(lambda _: P("d"), t)
+        return ResidualState(agent=rep(ts.agent), norm=rep(ts.norm), cls=rep(ts.cls), env=split(ts.env),
+                             buffer=replay.Buffer(data=split(ts.buffer.data), ptr=P(), size=P()),
+                             windows=Windows(x=P("d"), label=P("d"), weight=P("d"), ptr=P()),
+                             feat_ring=P("d"), label_ring=P("d"), age=P("d"), cls_carry=split(ts.cls_carry),
+                             key=P(), env_steps=P(), updates=P())
 
     # ------------------------------------------------------------------------------ state
     def init(self, key) -> ResidualState:
@@ -187,22 +205,24 @@ class ResidualTrainer:
             feat_ring=jnp.zeros((E, T, self.feat_dim)), label_ring=jnp.zeros((E, T)), age=jnp.zeros(E, jnp.int32),
             cls_carry=clf.stream_init(cls.params, window=T, batch_shape=(E,)), key=k_r,
             env_steps=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32))
-        return jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), ts)
+        return self.place(jax.tree_util.tree_map(lambda x: jnp.array(x, copy=True), ts))
 
     # -------------------------------------------------------------------------- iteration
     def _iterate(self, ts: ResidualState, random: bool, learn: bool):
         env, agent, l, c = self.env, self.agent, self.loop, self.cfg
         key, k_collect, k_update, k_cls = jax.random.split(ts.key, 4)
         cls_params = ts.cls.params
+        ids = self._env_ids()  # (shapes below are this device's share: E = its envs, W = its windows)
 
         def env_step(carry, k):
             state, cls_carry, fring, lring, age = carry
             prob = state.info["env"].classifier
             res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob)
+            keys = jax.vmap(lambda i: jax.random.fold_in(k, i))(ids)  # per env: sharding-invariant
             if random:
-                delta = jax.random.uniform(k, (l.num_envs, 12), minval=-1.0, maxval=1.0)
+                delta = jax.vmap(lambda kk: jax.random.uniform(kk, (12,), minval=-1.0, maxval=1.0))(keys)
             else:
-                delta = agent.explore(ts.agent.actor, nz.normalize(ts.norm, res_obs), k)
+                delta = agent.explore_per_env(ts.agent.actor, nz.normalize(ts.norm, res_obs), keys)
             a = compose(a_base, delta, prob, c.residual_scale, c.gate_by_classifier)
             nxt = jax.vmap(env.step)(state, a)
             cls_carry, p_next = clf.env_stream_step(cls_params, cls_carry, env, nxt, self.features)
@@ -227,36 +247,40 @@ class ResidualTrainer:
         carry0 = (ts.env, ts.cls_carry, ts.feat_ring, ts.label_ring, ts.age)
         (env_state, cls_carry, fring, lring, age), (trs, ms) = jax.lax.scan(
             env_step, carry0, jax.random.split(k_collect, l.steps_per_iter))
-        flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), trs)
-        norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze))
+        # env-major rows, as in OffPolicyTrainer: the same buffer layout on one or several devices
+        flat = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:]), trs)
+        norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze), self.axis)
         buffer = replay.insert(ts.buffer, flat)
         # labelled windows from the same rollouts (the last T steps of every env)
         last = lring[:, -c.label_steps:]
         human, none = jnp.all(last > 0.5, -1), jnp.all(last < 0.5, -1)
         weight = ((age >= self.window) & (human | none)).astype(jnp.float32)
-        W, E = c.window_capacity, l.num_envs
+        W, E = ts.windows.label.shape[0], self.local_envs
         win = Windows(x=jax.lax.dynamic_update_slice_in_dim(ts.windows.x, fring, ts.windows.ptr, 0),
                       label=jax.lax.dynamic_update_slice_in_dim(ts.windows.label, human.astype(jnp.float32), ts.windows.ptr, 0),
                       weight=jax.lax.dynamic_update_slice_in_dim(ts.windows.weight, weight, ts.windows.ptr, 0),
                       ptr=(ts.windows.ptr + E) % W)
-        s = lambda k: jnp.sum(ms[k])
-        metrics = {"reward": jnp.mean(ms["reward"]), "episodes": s("done"), "falls": s("fell"),
+        s = lambda k: self._tot(jnp.sum(ms[k]))  # sums and means over all devices' envs
+        mean = lambda x: self._avg(jnp.mean(x))
+        n_steps = self._tot(ms["human_steps"].size)
+        metrics = {"reward": mean(ms["reward"]), "episodes": s("done"), "falls": s("fell"),
                    "ep_return_sum": s("ep_return_sum"), "ep_length_sum": s("ep_length_sum"),
-                   "forward_speed": jnp.mean(ms["forward_speed"]), "unstable": s("unstable"),
-                   "handle_force": jnp.mean(ms["handle_force"]), "residual_size": jnp.mean(ms["residual"]),
+                   "forward_speed": mean(ms["forward_speed"]), "unstable": s("unstable"),
+                   "handle_force": mean(ms["handle_force"]), "residual_size": mean(ms["residual"]),
                    "p_when_human": s("p_human_sum") / jnp.maximum(s("human_steps"), 1.0),
-                   "p_when_not": s("p_other_sum") / jnp.maximum(ms["human_steps"].size - s("human_steps"), 1.0),
-                   "window_usable": jnp.mean(weight)}
+                   "p_when_not": s("p_other_sum") / jnp.maximum(n_steps - s("human_steps"), 1.0),
+                   "window_usable": mean(weight)}
         agent_state, cls_state, updates = ts.agent, ts.cls, ts.updates
         if learn:
             def sample(k):
-                b = replay.sample(buffer, k, self.redq_cfg.batch_size)
+                b = replay.sample(buffer, self._device_key(k), self.local_batch)  # this device's slice
                 return b._replace(obs=nz.normalize(norm, b.obs), next_obs=nz.normalize(norm, b.next_obs))
 
             agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates)
             metrics.update(um)
             updates = updates + l.critic_updates_per_iter
-            cls_state, cm = classifier_updates(cls_state, win, k_cls, c.classifier_updates_per_iter, c.classifier_batch)
+            cls_state, cm = classifier_updates(cls_state, win, k_cls, c.classifier_updates_per_iter, self.local_cls_batch,
+                                               self.axis)
             metrics.update(cm)
         ts = ResidualState(agent=agent_state, norm=norm, cls=cls_state, env=env_state, buffer=buffer, windows=win,
                            feat_ring=fring, label_ring=lring, age=age, cls_carry=cls_carry, key=key,
@@ -265,8 +289,10 @@ class ResidualTrainer:
 
     # ------------------------------------------------------------------------- evaluation
     def controller(self, ts: ResidualState, env, use_residual: bool = True) -> ResidualController:
-        hook = ClassifierHook(ts.cls.params, self.window, self.features)
-        return ResidualController(env, self.base_actor, self.base_norm, self.agent.actor_net, ts.agent.actor, ts.norm, hook,
+        # this process's copy of the (replicated) networks: the evaluation runs on one device
+        cls_params, actor, norm = distributed.local_copy((ts.cls.params, ts.agent.actor, ts.norm))
+        hook = ClassifierHook(cls_params, self.window, self.features)
+        return ResidualController(env, self.base_actor, self.base_norm, self.agent.actor_net, actor, norm, hook,
                                   self.cfg.residual_scale, self.cfg.gate_by_classifier, use_residual)
 
     def evaluate(self, ts: ResidualState, key) -> dict:
@@ -307,21 +333,29 @@ def nets_hidden_last(actor_params) -> int:
     return int(nets.dense_layers(actor_params)[-1][0].shape[0])
 
 
-def classifier_updates(cls: clf.TrainState, win: Windows, key, n: int, batch: int):
-    """n Adam steps of the weighted cross-entropy on uniformly drawn windows (weight 0 = unusable)."""
+def classifier_updates(cls: clf.TrainState, win: Windows, key, n: int, batch: int, axis: str | None = None):
+    """n Adam steps of the weighted cross-entropy on uniformly drawn windows (weight 0 = unusable).
+    With `axis` (inside shard_map) each device draws `batch` windows from its share of the ring and
+    the loss is the weighted mean over all devices' draws (weights and gradients summed)."""
     import optax
 
     C = win.label.shape[0]
+    tot = (lambda x: jax.lax.psum(x, axis)) if axis else (lambda x: x)
 
-    def loss_fn(params, x, y, w):
+    def loss_fn(params, x, y, w, wsum):
         logits = clf.classifier_logits(params, x)
         l = optax.sigmoid_binary_cross_entropy(logits, y)
-        acc = jnp.sum(w * ((logits > 0) == (y > 0.5))) / jnp.maximum(jnp.sum(w), 1.0)
-        return jnp.sum(w * l) / jnp.maximum(jnp.sum(w), 1.0), acc
+        acc = jnp.sum(w * ((logits > 0) == (y > 0.5))) / wsum
+        return jnp.sum(w * l) / wsum, acc
 
     def body(cls, k):
+        if axis:
+            k = jax.random.fold_in(k, jax.lax.axis_index(axis))
         idx = jax.random.randint(k, (batch,), 0, C)
-        (loss, acc), g = jax.value_and_grad(loss_fn, has_aux=True)(cls.params, win.x[idx], win.label[idx], win.weight[idx])
+        w = win.weight[idx]
+        wsum = jnp.maximum(tot(jnp.sum(w)), 1.0)
+        (loss, acc), g = jax.value_and_grad(loss_fn, has_aux=True)(cls.params, win.x[idx], win.label[idx], w, wsum)
+        loss, acc, g = tot(loss), tot(acc), tot(g)  # this device's part of the global weighted mean
         upd, opt = cls.tx.update(g, cls.opt_state, cls.params)
         return cls.replace(step=cls.step + 1, params=optax.apply_updates(cls.params, upd), opt_state=opt), (loss, acc)
 
@@ -344,10 +378,6 @@ def default_run_name(cfg) -> str:
 
 
 def check_inputs(cfg) -> None:
-    if cfg.train.devices > 1:  # its classifier windows and gated updates are not split over a mesh yet
-        raise GuidedogInputError("train.devices", f"the residual stage trains on one device, got {cfg.train.devices}")
-    if jax.process_count() > 1:
-        raise GuidedogInputError("--coordinator", "the residual stage trains in one process")
     pretrained.load(cfg.init)
     if cfg.classifier:
         clf.load_classifier(cfg.classifier)
@@ -359,7 +389,7 @@ def run(cfg: ResidualConfig, run_dir: Path) -> int:
     trainer = ResidualTrainer(cfg, pre, cls_init)
     meta = {"stage": "residual", "config": config_lib.to_dict(cfg), "base": pre.source}
     rc = train(trainer, run_dir, cfg.seed, meta, init_state=trainer.init, desc="residual")
-    if rc == 0 and cfg.follow_episodes > 0:
+    if rc == 0 and cfg.follow_episodes > 0 and distributed.is_primary():  # process 0 of several writes it
         write_follow_report(cfg, run_dir, trainer)
     return rc
 
