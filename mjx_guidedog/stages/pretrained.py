@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from .. import checkpoint as ckpt
 from .. import config as config_lib
 from .. import policy as policy_lib
+from ..agents import networks as nets
 from ..agents import normalizer as nz
 from ..agents.redq import REDQ, REDQConfig, REDQState
 from ..errors import GuidedogInputError
@@ -69,8 +70,8 @@ def _widen_first(params, old_in: int, extra: int):
 
 
 def hidden_widths(actor_params) -> list[int]:
-    """Hidden layer widths of an actor parameter tree (every Dense kernel but the output's)."""
-    return [int(x.shape[-1]) for x in jax.tree_util.tree_leaves(actor_params) if x.ndim == 2][:-1]
+    """Hidden layer widths of an actor parameter tree (every Dense layer but the output's)."""
+    return [int(kernel.shape[1]) for kernel, _ in nets.dense_layers(actor_params)[:-1]]
 
 
 def check_actor_sizes(pre: Pretrained, actor_hidden) -> None:

@@ -159,7 +159,7 @@ class ResidualTrainer(MeshParallel):
         self.env = GuideDogEnv(cfg.env, num_envs=l.num_envs)
         self.batched = BatchedEnv(self.env, l.num_envs)
         self.base_actor, self.base_norm = pre.actor, pre.norm
-        feat_dim = nets_hidden_last(pre.actor)
+        feat_dim = pretrained.hidden_widths(pre.actor)[-1]  # the base's feature vector: its last hidden layer
         self.res_obs_dim = 12 + feat_dim + 1
         self.act_dim = 12
         self.agent = REDQ(cfg.redq, self.res_obs_dim, self.act_dim, axis_name=self.axis)
@@ -325,12 +325,6 @@ class ResidualTrainer(MeshParallel):
         clf.save_classifier(run_dir / "classifier.msgpack", ts.cls.params,
                             {"window": self.window, "features": list(self.features), "label_steps": self.cfg.label_steps,
                              "source": "residual stage (trained jointly)"})
-
-
-def nets_hidden_last(actor_params) -> int:
-    from ..agents import networks as nets
-
-    return int(nets.dense_layers(actor_params)[-1][0].shape[0])
 
 
 def classifier_updates(cls: clf.TrainState, win: Windows, key, n: int, batch: int, axis: str | None = None):
