@@ -68,6 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _trains_on_a_mesh(cfg) -> bool:
+    """The REDQ stages (their LoopConfig has `devices`) split over devices and processes."""
+    return hasattr(getattr(cfg, "train", None), "devices")
+
+
 def resolve_config(args):
     mod = _stage_module(args.stage)
     preset = args.preset or mod.default_preset()
@@ -78,7 +83,7 @@ def resolve_config(args):
     if args.devices is not None:
         if args.devices < 0:
             raise GuidedogInputError("--devices", f"must be >= 0 (0 = all local devices), got {args.devices}")
-        if not hasattr(getattr(cfg, "train", None), "devices"):
+        if not _trains_on_a_mesh(cfg):
             raise GuidedogInputError("--devices", f"stage {args.stage} trains on one device")
         import jax
 
@@ -111,7 +116,7 @@ def main(argv=None) -> int:
         raise GuidedogInputError("--steps", f"must be a positive number of env steps, got {args.steps}")
     distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     mod, cfg = resolve_config(args)
-    if distributed.process_count() > 1 and not hasattr(getattr(cfg, "train", None), "devices"):
+    if distributed.process_count() > 1 and not _trains_on_a_mesh(cfg):
         raise GuidedogInputError("--coordinator", f"stage {args.stage} trains in one process")
     if args.print_config:
         print(json.dumps(config_lib.to_dict(cfg), indent=2, sort_keys=True))

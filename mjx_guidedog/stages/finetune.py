@@ -24,7 +24,7 @@ from pathlib import Path
 
 import jax
 
-from .. import follow_eval
+from .. import distributed, follow_eval
 from ..agents.redq import REDQConfig
 from ..controllers import ClassifierHook, PolicyController
 from ..env import FINETUNE_REWARD, EnvConfig, EpisodeConfig, ObsConfig, PerturbConfig, RandomizationConfig
@@ -118,7 +118,7 @@ def run(cfg: FinetuneConfig, run_dir: Path) -> int:
     meta = policy_meta("finetune", cfg.env, cfg.redq, trainer.obs_dim, trainer.act_dim)
     rc = train(trainer, run_dir, cfg.seed, meta, init_state=lambda k: trainer.init(k, agent_state, norm),
                desc="finetune")
-    if rc == 0 and cfg.follow_episodes > 0 and jax.process_index() == 0:  # process 0 of several writes it
+    if rc == 0 and cfg.follow_episodes > 0 and distributed.is_primary():  # process 0 of several writes it
         write_follow_report(cfg, run_dir, pre, hook)
     return rc
 
