@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import shutil
 from pathlib import Path
 
@@ -47,7 +48,9 @@ def command_for(res: dict, run_dir: str) -> str:
     for key, value in _flat(res["config"]):
         if key in ("seed", "data.seed") or base.get(key) == value:
             continue
-        sets.append(f" --set {key}={value if isinstance(value, str) else json.dumps(value)}")
+        # shell-quoted, compact JSON: the line pastes into a shell as it stands
+        text = value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
+        sets.append(" --set " + shlex.quote(f"{key}={text}"))
     seed = f" --seed {res['config']['seed']}" if res["config"]["seed"] != base["seed"] else ""
     return f"python -m mjx_guidedog.train --stage classifier --preset {preset}{seed} --workdir {run_dir}" + "".join(sets)
 
