@@ -131,6 +131,11 @@ class DataConfig:
     feedback_off_s: tuple[float, float] = (1.0, 3.0)
     episode_steps: int = 300
     min_overlap: float = 0.25  # required force_overlap of the test set
+    # Training-people augmentation (augment_people): each training person also as virtual people
+    # with the force x amp and the cadence x rate, for every listed amp x rate; (1.0,) = as recorded.
+    # The held-out test people are never augmented.
+    gait_amps: tuple[float, ...] = (1.0,)
+    gait_rates: tuple[float, ...] = (1.0,)
     # Reuse datasets written earlier (paths to .npz); "" = build (and save in the run directory)
     train_file: str = ""
     test_file: str = ""
@@ -154,6 +159,9 @@ class DataConfig:
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
                 return f"data.{name} must be [low, high] with 0 <= low <= high"
+        if not self.gait_amps or not self.gait_rates or min(self.gait_amps) <= 0 or not all(
+                0.5 <= r <= 2.0 for r in self.gait_rates):
+            return "data.gait_amps must be non-empty and > 0, data.gait_rates non-empty and in [0.5, 2]"
         return None
 
     @property
@@ -200,27 +208,60 @@ def collection_env_config(env_cfg, cfg: DataConfig, mode: str, gait_split: str):
     return dataclasses.replace(env_cfg, perturb=p, episode=e)
 
 
-def gait_banks(dt: float) -> dict[str, tuple[object, list[str]]]:
+def augment_people(accel: list[np.ndarray], speed: list[np.ndarray], mass: list[float], ids: list[str],
+                   amps=(1.0,), rates=(1.0,)) -> tuple[list[np.ndarray], list[np.ndarray], list[float], list[str]]:
+    """Virtual people from real ones (training only): every (person, amp, rate) combination, with the
+    trunk acceleration played back `rate` times faster (cadence x rate: linear interpolation of the
+    recording at t x rate; treadmill speed x rate) and the force scaled by `amp` (through the mass,
+    F = gain x mass x a). amp = rate = 1 is the person as recorded. Why: the held-out people differ
+    from the eight training people mostly in cadence and in how hard their trunk moves; without
+    variation in those the LSTM memorises the training people's gait (train 99.6% vs 95% held-out)."""
+    out_a, out_v, out_m, out_id = [], [], [], []
+    for a, v, m, pid in zip(accel, speed, mass, ids):
+        for r in rates:
+            n = max(int(np.floor((len(a) - 1) / r)) + 1, 1)
+            t = np.arange(n) * r  # sample positions in the recording
+            ar = np.stack([np.interp(t, np.arange(len(a)), a[:, k]) for k in range(3)], -1).astype(np.float32)
+            vr = (np.interp(t, np.arange(len(v)), v) * r).astype(np.float32)
+            for g in amps:
+                out_a.append(ar)
+                out_v.append(vr)
+                out_m.append(float(m) * g)
+                out_id.append(pid if (g == 1.0 and r == 1.0) else f"{pid}@a{g:g}r{r:g}")
+    return out_a, out_v, out_m, out_id
+
+
+def gait_banks(dt: float, amps=(1.0,), rates=(1.0,)) -> dict[str, tuple[object, list[str]]]:
     """The "train" and "heldout" gait banks padded to one shape: people repeated cyclically up to
     the larger count (a uniform draw over the slots stays uniform over the people), samples
     zero-padded past each person's length (the bank wraps indices modulo the length). Same shapes
     let one compiled rollout serve both splits (the bank is an argument of `Collector.chunk`).
-    Returns {split: (GaitBank, person id of each slot)}."""
+    `amps` / `rates`: the training people's virtual variants (augment_people); the held-out people
+    are always as recorded. Returns {split: (GaitBank, person id of each slot)}."""
     from . import gait
 
-    raw = {s: (gait.load_bank(s, dt=dt), gait.bank_ids(s)) for s in ("train", "heldout")}
-    P = max(b.length.shape[0] for b, _ in raw.values())
-    T = max(b.accel.shape[1] for b, _ in raw.values())
+    raw = {}
+    for s in ("train", "heldout"):
+        b, ids = gait.load_bank(s, dt=dt), gait.bank_ids(s)
+        L = np.asarray(b.length)
+        people = ([np.asarray(b.accel)[i, : L[i]] for i in range(len(ids))], [np.asarray(b.speed)[i, : L[i]] for i in range(len(ids))],
+                  [float(x) for x in np.asarray(b.mass)], list(ids))
+        if s == "train":
+            people = augment_people(*people, amps=amps, rates=rates)
+        raw[s] = people
+    P = max(len(r[3]) for r in raw.values())
+    T = max(max(len(a) for a in r[0]) for r in raw.values())
     out = {}
-    for s, (b, ids) in raw.items():
-        idx = np.arange(P) % b.length.shape[0]
+    for s, (accels, speeds, masses, ids) in raw.items():
+        idx = np.arange(P) % len(ids)
         accel = np.zeros((P, T, 3), np.float32)
         speed = np.zeros((P, T), np.float32)
-        accel[:, : b.accel.shape[1]] = np.asarray(b.accel)[idx]
-        speed[:, : b.speed.shape[1]] = np.asarray(b.speed)[idx]
+        for j, i in enumerate(idx):
+            accel[j, : len(accels[i])] = accels[i]
+            speed[j, : len(speeds[i])] = speeds[i]
         bank = gait.GaitBank(accel=jnp.asarray(accel), speed=jnp.asarray(speed),
-                             length=jnp.asarray(np.asarray(b.length)[idx]), mass=jnp.asarray(np.asarray(b.mass)[idx]),
-                             dt=b.dt)
+                             length=jnp.asarray(np.array([len(accels[i]) for i in idx], np.int32)),
+                             mass=jnp.asarray(np.array([masses[i] for i in idx], np.float32)), dt=dt)
         out[s] = (bank, [ids[i] for i in idx])
     return out
 
@@ -386,7 +427,7 @@ def build_split(cfg: DataConfig, env_cfg, split: str, act_factory: Callable | No
         ecfg = collection_env_config(env_cfg, cfg, cond, "train")  # the bank comes per chunk
         if cond not in collectors:
             if banks is None and cond in ("gait", "both"):
-                banks = gait_banks(ecfg.control.ctrl_dt)
+                banks = gait_banks(ecfg.control.ctrl_dt, cfg.gait_amps, cfg.gait_rates)
             collectors[cond] = Collector(ecfg, cfg, act_factory, banks)
         col = collectors[cond]
         if col.uses_gait:

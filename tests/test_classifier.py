@@ -192,6 +192,32 @@ def test_window_rule_on_a_hand_made_trajectory():
     assert len(k2) < len(kinds)
 
 
+def test_augment_people_cadence_and_amplitude():
+    a = np.stack([np.arange(11.0), 2 * np.arange(11.0), np.ones(11)], -1)
+    v = np.full(11, 1.2)
+    acc, spd, mass, ids = cd.augment_people([a], [v], [70.0], ["P01"], amps=(0.5, 1.0), rates=(1.0, 2.0))
+    assert ids == ["P01@a0.5r1", "P01", "P01@a0.5r2", "P01@a1r2"]
+    np.testing.assert_array_equal(acc[1], a)  # amp = rate = 1: the person as recorded
+    assert mass == [35.0, 70.0, 35.0, 70.0]  # the force scales through the mass
+    np.testing.assert_allclose(acc[3], a[::2])  # twice the cadence: every other sample, 6 of 11
+    np.testing.assert_allclose(spd[3], 2.4)
+    acc, *_ = cd.augment_people([a], [v], [70.0], ["P01"], rates=(1.5,))
+    np.testing.assert_allclose(acc[0][:, 0], np.arange(7) * 1.5)  # linear interpolation at t x 1.5
+
+
+def test_gait_banks_augment_training_people_only():
+    plain, aug = cd.gait_banks(0.033), cd.gait_banks(0.033, amps=(0.8, 1.25), rates=(0.9, 1.1))
+    assert len(set(aug["train"][1])) == 4 * len(set(plain["train"][1]))
+    assert set(aug["heldout"][1]) == set(plain["heldout"][1])  # test people as recorded
+    held = aug["heldout"][0]
+    for j, pid in enumerate(aug["heldout"][1][:2]):  # same samples as the unaugmented bank's slot
+        i = plain["heldout"][1].index(pid)
+        n = int(plain["heldout"][0].length[i])
+        assert int(held.length[j]) == n
+        np.testing.assert_array_equal(np.asarray(held.accel[j, :n]), np.asarray(plain["heldout"][0].accel[i, :n]))
+    assert aug["train"][0].accel.shape == held.accel.shape  # one compiled rollout serves both
+
+
 # --------------------------------------------------------------------------------- the builder
 def _smoke_data():
     from mjx_guidedog.stages.classifier import PRESETS
