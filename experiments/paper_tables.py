@@ -179,12 +179,34 @@ def fmt_seeds(a: dict, digits: int = 1) -> str:
     return s
 
 
-def read_policy_runs(runs_dir: Path, variants, seeds) -> dict:
-    """{variant: {seed: run_dir}} for the run directories that hold a policy.msgpack."""
+def run_dir_of(runs_dir: Path, variant: str, seed: int, overrides: dict | None = None) -> Path:
+    """RUNS_DIR/pretrain-<variant>-s<seed>, or the directory --run named for this variant and seed."""
+    return Path((overrides or {}).get((variant, seed)) or Path(runs_dir) / run_name(variant, seed))
+
+
+def parse_run_overrides(items, parser) -> dict:
+    """--run VARIANT:SEED=DIR (repeatable) -> {(variant, seed): Path}; each DIR must hold policy.msgpack."""
+    out = {}
+    for item in items or []:
+        key, sep, path = item.partition("=")
+        variant, sep2, seed = key.partition(":")
+        if not sep or not sep2 or variant not in VARIANTS or not seed.lstrip("-").isdigit():
+            parser.error(f"--run {item!r}: expected VARIANT:SEED=DIR with VARIANT one of {', '.join(VARIANTS)}")
+        if not (Path(path) / "policy.msgpack").is_file():
+            parser.error(f"--run {item!r}: {path} holds no policy.msgpack")
+        if (variant, int(seed)) in out:
+            parser.error(f"--run {item!r}: {variant}:{seed} given twice")
+        out[(variant, int(seed))] = Path(path)
+    return out
+
+
+def read_policy_runs(runs_dir: Path, variants, seeds, overrides: dict | None = None) -> dict:
+    """{variant: {seed: run_dir}} for the run directories that hold a policy.msgpack (overrides:
+    {(variant, seed): dir} from --run, used instead of RUNS_DIR/pretrain-<variant>-s<seed>)."""
     out = {}
     for v in variants:
         for s in seeds:
-            d = Path(runs_dir) / run_name(v, s)
+            d = run_dir_of(runs_dir, v, s, overrides)
             if (d / "policy.msgpack").is_file():
                 out.setdefault(v, {})[s] = d
     return out
@@ -209,7 +231,7 @@ def train_all(args) -> dict:
     todo, info = [], {}
     for seed in args.seeds:  # seed-major: a variant's first seed compiles, the later ones reuse the cache
         for v in VARIANTS:
-            d = runs_dir / run_name(v, seed)
+            d = run_dir_of(runs_dir, v, seed, args.run_overrides)
             if (d / "policy.msgpack").is_file():
                 info[d.name] = {"trained_now": False}
             elif args.no_train:
@@ -384,7 +406,11 @@ def parse_args(argv=None):
                    help="train config override, repeatable (replaces tiny's own)")
     p.add_argument("--no-train", action="store_true", help="only evaluate the runs that exist")
     p.add_argument("--dr", action="store_true", help="domain randomisation on in evaluation")
+    p.add_argument("--run", dest="runs", action="append", default=[], metavar="VARIANT:SEED=DIR",
+                   help="use the finished run in DIR (it holds policy.msgpack) for this variant and seed "
+                        "instead of RUNS_DIR/pretrain-VARIANT-sSEED; repeatable")
     a = p.parse_args(argv)
+    a.run_overrides = parse_run_overrides(a.runs, p)
     base = TINY if a.tiny else FULL
     for k in ("preset", "seeds", "episodes", "eval_steps", "jobs", "runs_dir", "out_dir", "sets"):
         if getattr(a, k) is None:
@@ -406,7 +432,7 @@ def main(argv=None) -> int:
     t_trained = time.time()
 
     enable_compile_cache(cache)
-    runs = read_policy_runs(a.runs_dir, VARIANTS, a.seeds)
+    runs = read_policy_runs(a.runs_dir, VARIANTS, a.seeds, a.run_overrides)
     if not runs:
         print(f"no policies under {a.runs_dir}", file=sys.stderr)
         return 1
@@ -424,14 +450,14 @@ def main(argv=None) -> int:
     runs_meta = {}
     for v in VARIANTS:
         for s in a.seeds:
-            d = Path(a.runs_dir) / run_name(v, s)
+            d = run_dir_of(a.runs_dir, v, s, a.run_overrides)
             m = {"run_dir": str(d), **train_info.get(d.name, {})}
             fe = d / "final_eval.json"
             if fe.is_file():
                 f = json.loads(fe.read_text())
                 m.update(train_env_steps=f.get("env_steps"), train_wall_s=f.get("wall_time_s"),
                          train_device=f.get("device"))
-            runs_meta[d.name] = m
+            runs_meta[run_name(v, s)] = m
     import jax  # noqa: F401  (initialised by the evaluation)
 
     eval_device = jax_description()

@@ -185,3 +185,20 @@ def test_scripts_without_policies_fail_clearly(tmp_path):
     r = _script("paper_tables.py", "--no-train", "--runs-dir", tmp_path, "--out-dir", tmp_path / "o", timeout=300)
     assert r.returncode == 1 and "no policies" in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_paper_tables_run_overrides(tmp_path):
+    """--run VARIANT:SEED=DIR points one variant and seed at a run trained elsewhere."""
+    pt = _paper_tables_module()
+    runs, elsewhere = tmp_path / "runs", tmp_path / "pretrain_gpu_random"
+    for d in (runs / "pretrain-none-s0", runs / "pretrain-random-s0", elsewhere):
+        d.mkdir(parents=True)
+        (d / "policy.msgpack").write_bytes(b"x")
+    a = pt.parse_args(["--runs-dir", str(runs), "--run", f"random:0={elsewhere}"])
+    got = pt.read_policy_runs(a.runs_dir, pt.VARIANTS, [0, 1], a.run_overrides)
+    assert got == {"none": {0: runs / "pretrain-none-s0"}, "random": {0: elsewhere}}
+    for bad in (f"walk:0={elsewhere}", f"random={elsewhere}", f"random:x={elsewhere}", f"random:0={tmp_path}"):
+        with pytest.raises(SystemExit):
+            pt.parse_args(["--runs-dir", str(runs), "--run", bad])
+    with pytest.raises(SystemExit):
+        pt.parse_args(["--run", f"random:0={elsewhere}", "--run", f"random:0={elsewhere}"])

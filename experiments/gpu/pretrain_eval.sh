@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
-# One device call: one pretrain run (VARIANT, extra flags in SET) for WALL seconds of wall time
+# One device call: one pretrain run (VARIANT, SEED, extra flags in SET) for WALL seconds of wall time
 # (train.max_wall_s, compile included), then the evaluate CLI on its policy under no perturbation and
 # under the held-out people's gait force (100 episodes x 600 steps, DR off); results in $OUT.
 set -u
 source experiments/gpu/setup.sh
 VARIANT=${VARIANT:-both}
+SEED=${SEED:-0}
 WALL=${WALL:-480}
-RUN=/tmp/run_$VARIANT
+RUN=/tmp/pretrain-$VARIANT-s$SEED  # paper_tables.py's run name: the result can go into its RUNS_DIR
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $OUT/device.txt
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >> $OUT/device.txt
-python3 -m mjx_guidedog.train --stage pretrain --preset gpu --perturb $VARIANT --workdir $RUN \
+python3 -m mjx_guidedog.train --stage pretrain --preset gpu --perturb $VARIANT --seed $SEED --workdir $RUN \
   --set train.checkpoint_buffer=false --set train.max_wall_s=$WALL ${SET:-} > $OUT/train.log 2>&1
 echo "train exit $?" >> $OUT/train.log
 for f in config.json metrics.jsonl final_eval.json random_policy_eval.json policy.msgpack agent.msgpack; do
