@@ -60,14 +60,17 @@ def main(argv=None) -> int:
               "| quantity | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for group, key, label in ROWS:
         lines.append(f"| {label} | " + " | ".join(_cell(res[n][group][key]) for n in names) + " |")
-    lines += ["", "Per intent (episodes; force N; motion along the command):", "",
+    lines += ["", "Per intent (episodes; force N; motion along the command; falls by cause, fall_cause in "
+              "mjx_guidedog/follow_eval.py):", "",
               "| intent | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for it in INTENTS:
         cells = []
         for n in names:
             f = res[n]["follow"]
             n_ep, force, along = f.get(it + "_episodes", 0), f.get(it + "_force"), f.get(it + "_along")
-            cells.append(f"{n_ep} ep" if force is None else f"{n_ep} ep; {force:.2f} N; {along:+.3f}")
+            falls = f.get(it + "_falls")  # absent in follow_eval.json files written before it was recorded
+            why = "" if falls is None else "; falls " + (", ".join(f"{c} {k}" for c, k in falls.items() if k) or "0")
+            cells.append(f"{n_ep} ep" if force is None else f"{n_ep} ep; {force:.2f} N; {along:+.3f}{why}")
         lines.append(f"| {it} | " + " | ".join(cells) + " |")
     out = a.out or a.run_dir / "follow_summary.md"
     out.write_text("\n".join(lines) + "\n")

@@ -10,6 +10,8 @@ for 4 s through the handle spring-damper. Per episode:
                    twist: mean over the feedback of the heading change since the onset, signed so
                    that > 0 = it turned the way it was pulled (rad)
   followed         along_command > 0 (moved in the commanded direction)
+  fall_cause       index into FALL_CAUSES of what ended the episode before its time limit (the
+                   env's fail/* flags, first set one), -1 if it did not end early
 Random-push episodes (600 steps, pushes as in training): the imitation return and the fall rate,
 which the follow behaviour must not cost.
 """
@@ -25,6 +27,9 @@ import numpy as np
 from .env import EnvConfig, GuideDogEnv
 from .env.perturbations import TWIST_LEFT, TWIST_RIGHT
 from .evaluation import eval_env_config, summarize
+
+
+FALL_CAUSES = ("contact", "root_pos", "root_rot", "joint_limit", "unstable")  # GuideDogEnv's fail/* metrics
 
 
 def follow_env_config(cfg: EnvConfig, steps: int = 165) -> EnvConfig:
@@ -47,7 +52,7 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
         carry = controller.init(episodes)
         z = jnp.zeros(episodes)
         acc0 = dict(alive=jnp.ones(episodes, bool), n=z, force=z, along=z, intent=jnp.zeros(episodes, jnp.int32),
-                    length=z, ret=z)
+                    length=z, ret=z, cause=jnp.full(episodes, -1, jnp.int32))
 
         def body(c, k):
             state, carry, acc = c
@@ -71,7 +76,10 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
             ok = active & (nxt.done == 0)  # the auto-reset state is another episode's
             f = ok.astype(jnp.float32)
             alive = acc["alive"]
+            flags = jnp.stack([nxt.metrics[f"fail/{c}"] > 0 for c in FALL_CAUSES], -1)
+            failed = alive & jnp.any(flags, -1)  # a time-limit ending sets no fail/* flag
             new = dict(
+                cause=jnp.where(failed, jnp.argmax(flags, -1).astype(jnp.int32), acc["cause"]),
                 n=acc["n"] + f, force=acc["force"] + f * nxt.metrics["handle_force"], along=acc["along"] + f * along,
                 intent=jnp.where(ok, fb.intent, acc["intent"]),
                 length=acc["length"] + alive, ret=acc["ret"] + alive * nxt.reward,
@@ -82,7 +90,8 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
         (_, _, acc), _ = jax.lax.scan(body, (state, carry, acc0), jax.random.split(k_act, steps))
         n = jnp.maximum(acc["n"], 1.0)
         return dict(force=acc["force"] / n, along_command=acc["along"] / n, followed=(acc["along"] > 0) & (acc["n"] > 0),
-                    feedback_steps=acc["n"], intent=acc["intent"], episode_length=acc["length"], episode_return=acc["ret"])
+                    feedback_steps=acc["n"], intent=acc["intent"], episode_length=acc["length"], episode_return=acc["ret"],
+                    fall_cause=acc["cause"])
 
     return jax.jit(run)
 
@@ -102,7 +111,9 @@ def follow_summary(per: dict, steps: int) -> dict:
         out[f"{name}_along"] = float(per["along_command"][m].mean()) if m.any() else float("nan")
         out[f"{name}_force"] = float(per["force"][m].mean()) if m.any() else float("nan")
         out[f"{name}_episodes"] = int(m.sum())
+        out[f"{name}_falls"] = {c: int((m & (per["fall_cause"] == j)).sum()) for j, c in enumerate(FALL_CAUSES)}
     out["fell_rate"] = float((per["episode_length"] < steps).mean())  # ended before the time limit
+    out["fall_causes"] = {c: int((per["fall_cause"] == j).sum()) for j, c in enumerate(FALL_CAUSES)}
     return out
 
 

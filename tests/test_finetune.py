@@ -122,16 +122,23 @@ def test_follow_evaluation_measures_force_and_direction(base_policy):
     assert np.all(np.asarray(per["force"])[have] > 0)
     assert json.loads(json.dumps(follow_eval.finite(s)))  # valid JSON
     assert s["fell_rate"] == float(np.mean(np.asarray(per["episode_length"]) < 60))
+    # every episode that ended early has one recorded cause, the others none
+    cause, early = np.asarray(per["fall_cause"]), np.asarray(per["episode_length"]) < 60
+    assert np.all(cause[early] >= 0) and np.all(cause[~early] == -1)
+    assert sum(s["fall_causes"].values()) == int(early.sum())
 
 
 def test_follow_fall_rate_counts_against_the_time_limit():
     from mjx_guidedog import follow_eval
 
     per = {"feedback_steps": np.array([0, 5, 9]), "force": np.array([0.0, 3.0, 4.0]), "along_command": np.array([0.0, 0.1, -0.2]),
-           "followed": np.array([False, True, False]), "intent": np.array([0, 1, 2]), "episode_length": np.array([10, 20, 30])}
+           "followed": np.array([False, True, False]), "intent": np.array([0, 1, 2]), "episode_length": np.array([10, 20, 30]),
+           "fall_cause": np.array([0, 0, 2])}
     s = follow_eval.follow_summary(per, 60)
     assert s["fell_rate"] == 1.0  # all three ended before 60 steps (the longest one too)
     assert s["episodes_with_feedback"] == 2 and s["followed_rate"] == 0.5
+    assert s["fall_causes"] == {"contact": 2, "root_pos": 0, "root_rot": 1, "joint_limit": 0, "unstable": 0}
+    assert s["push_forward_falls"]["contact"] == 1 and s["twist_left_falls"]["root_rot"] == 1
     assert follow_eval.follow_summary({**per, "episode_length": np.array([60, 60, 30])}, 60)["fell_rate"] == 1 / 3
 
 
