@@ -213,9 +213,10 @@ def augment_people(accel: list[np.ndarray], speed: list[np.ndarray], mass: list[
     """Virtual people from real ones (training only): every (person, amp, rate) combination, with the
     trunk acceleration played back `rate` times faster (cadence x rate: linear interpolation of the
     recording at t x rate; treadmill speed x rate) and the force scaled by `amp` (through the mass,
-    F = gain x mass x a). amp = rate = 1 is the person as recorded. Why: the held-out people differ
-    from the eight training people mostly in cadence and in how hard their trunk moves; without
-    variation in those the LSTM memorises the training people's gait (train 99.6% vs 95% held-out)."""
+    F = gain x mass x a). amp = rate = 1 is the person as recorded. The idea: the LSTM memorises
+    the eight training people's gait (H100: train 99.6%, held-out 95%), so show it more force levels
+    and step rates. Measured on the CPU preset it does not help (85.98% vs 86.51% held-out,
+    experiments/results/classifier_cpu_features_aug/), so it is off by default."""
     out_a, out_v, out_m, out_id = [], [], [], []
     for a, v, m, pid in zip(accel, speed, mass, ids):
         for r in rates:
