@@ -202,3 +202,22 @@ def test_paper_tables_run_overrides(tmp_path):
             pt.parse_args(["--runs-dir", str(runs), "--run", bad])
     with pytest.raises(SystemExit):
         pt.parse_args(["--run", f"random:0={elsewhere}", "--run", f"random:0={elsewhere}"])
+
+
+def test_feedback_tolerance_tiny(tmp_path):
+    """The force cap reaches the handle: the walking policy does not follow, so with a 5 N cap the
+    person feels at most 5 N, with 30 N more than that."""
+    out = tmp_path / "ft"
+    r = _script("feedback_tolerance.py", "--tiny", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    blob = json.loads((out / "feedback_tolerance.json").read_text())
+    res = blob["results"]["walking_h100"]
+    lo, hi = res["5.0"], res["30.0"]
+    assert lo["episodes_with_feedback"] > 0 and hi["episodes_with_feedback"] > 0
+    assert lo["force"]["mean"] <= 5.0 + 1e-3 < hi["force"]["mean"]
+    assert sum(lo["fall_causes"].values()) == round(lo["fell_rate"] * lo["episodes"])
+    md = (out / "feedback_tolerance.md").read_text()
+    assert "Command: `python experiments/feedback_tolerance.py --tiny" in md and len(_rows(md)) == 3
+    assert _png_ok(out / "feedback_tolerance.png")
+    r = _script("feedback_tolerance.py", "--caps", "0", "--policy", "x=nope.msgpack")
+    assert r.returncode != 0 and "--caps" in r.stderr
