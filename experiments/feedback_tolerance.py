@@ -121,7 +121,7 @@ def plot(results: dict, caps, png: Path) -> None:
         nan = lambda x: float("nan") if x is None else x
         ax1.plot(caps, [nan(by_cap[str(c)]["fell_rate"]) for c in caps], "o-", label=label)
         ax2.plot(caps, [nan(by_cap[str(c)]["force"]["mean"]) for c in caps], "o-", label=label)
-    ax2.plot(caps, caps, "k:", lw=1, label="the cap (no following at all)")
+    ax2.plot(caps, caps, "k:", lw=1, label="the cap")
     ax1.set(xlabel="feedback force cap (N)", ylabel="episodes ending early", ylim=(-0.02, 1.02),
             title="falls in 4 s of feedback")
     ax2.set(xlabel="feedback force cap (N)", ylabel="mean handle force during feedback (N)",
@@ -162,8 +162,9 @@ def main(argv=None) -> int:
     plot(results, a.caps, a.out_dir / "feedback_tolerance.png")
     lines = ["# Feedback-force tolerance of pre-trained policies", "",
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
-             f"{a.episodes} episodes per point: 1 s walking, then one reactive feedback intent for the rest of the "
-             f"{a.steps} control steps ({a.steps * 0.033:.1f} s), the handle force capped at the cap; DR off, "
+             f"{a.episodes} episodes per point of {a.steps} control steps ({a.steps * 0.033:.1f} s): 1 s walking, "
+             "then up to 4 s of one reactive feedback intent (follow_eval.follow_env_config), the handle force "
+             "capped at the cap; DR off, "
              f"deterministic policy, the same episodes (seed {a.seed}) for every policy and cap "
              "(experiments/feedback_tolerance.py, mjx_guidedog/follow_eval.py).", "",
              "| policy | cap (N) | ended early | of which ground contact | mean handle force (N) | moved the commanded way |",
