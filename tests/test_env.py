@@ -351,3 +351,24 @@ def test_reactive_feedback_force_vanishes_when_the_robot_follows():
         else:  # the robot ignores the person: the spring stretches, the force grows to the cap
             assert forces[0] == pytest.approx(30.0 * np.linalg.norm(dv), rel=1e-3)
             assert forces[-1] == pytest.approx(cfg.feedback_force_n[1], rel=1e-3)
+            # a curriculum's cap replaces the configured one
+            assert float(jnp.linalg.norm(p.handle_force(ps, jnp.asarray(0.0), pos, vel, cap=7.5))) == pytest.approx(7.5, rel=1e-4)
+
+
+def test_feedback_cap_curriculum_schedule():
+    import dataclasses
+
+    from mjx_guidedog.env import EnvConfig, GuideDogEnv
+    from mjx_guidedog.env.config import PerturbConfig
+    from mjx_guidedog.evaluation import eval_env_config
+
+    pert = PerturbConfig(mode="feedback", feedback_model="reactive", feedback_cap_start_n=5.0,
+                         feedback_cap_env_steps=1000)
+    env = GuideDogEnv(EnvConfig(perturb=pert), num_envs=10)
+    cap = lambda n: float(env._feedback_cap(jnp.asarray(n, jnp.int32)))
+    assert cap(0) == 5.0 and cap(50) == pytest.approx(17.5) and cap(100) == 30.0 and cap(10**6) == 30.0
+    assert GuideDogEnv(EnvConfig(perturb=dataclasses.replace(pert, feedback_cap_env_steps=0)))._feedback_cap(
+        jnp.asarray(0)) is None  # off: the configured cap
+    assert eval_env_config(EnvConfig(perturb=pert), 100).perturb.feedback_cap_env_steps == 0  # full cap in evaluation
+    assert PerturbConfig(feedback_cap_start_n=40.0, feedback_cap_env_steps=10).validate() is not None
+    assert PerturbConfig(feedback_force_n=(1.0, 4.0)).validate() is None  # the curriculum off: start unchecked

@@ -151,6 +151,13 @@ class PerturbConfig:
     feedback_slow_mps: float = 0.4
     feedback_fast_mps: float = 0.3
     feedback_turn_mps: float = 0.3
+    # Force-cap curriculum (reactive model): the cap grows linearly from feedback_cap_start_n to
+    # feedback_force_n[1] N over feedback_cap_env_steps env steps in all (0 = off: the full cap from
+    # the start). Why: a pre-trained walker falls within 4 s in 12% of episodes at a 5 N cap but 60%
+    # at 10 N and 86% at 30 N (experiments/results/feedback_tolerance/), so a fine-tuning stage that
+    # starts at 30 N mostly sees falls before it sees anything to follow. Off in evaluation.
+    feedback_cap_start_n: float = 5.0
+    feedback_cap_env_steps: int = 0
 
     def validate(self):
         for name in ("gait_on_s", "gait_off_s", "push_on_s", "push_off_s", "feedback_on_s",
@@ -162,6 +169,9 @@ class PerturbConfig:
             return "perturb.gait_split must be train, heldout or all"
         if self.gait_gain_scale < 0:
             return "perturb.gait_gain_scale must be >= 0"
+        if self.feedback_cap_env_steps < 0 or (self.feedback_cap_env_steps > 0 and not
+                                               0 <= self.feedback_cap_start_n <= self.feedback_force_n[1]):
+            return "perturb.feedback_cap_env_steps must be >= 0, and with it 0 <= feedback_cap_start_n <= feedback_force_n[1]"
         return None
 
 

@@ -242,6 +242,15 @@ class GuideDogEnv(Env):
         p = jnp.clip(step_count.astype(jnp.float32) * self.num_envs / e.curriculum_env_steps, 0.0, 1.0)
         return jnp.round(e.curriculum_start + (e.max_steps - e.curriculum_start) * p ** 3).astype(jnp.int32)
 
+    def _feedback_cap(self, step_count):
+        """The reactive feedback force cap (N) after step_count x num_envs env steps, or None
+        (the configured cap) when the curriculum is off."""
+        p = self.cfg.perturb
+        if p.feedback_cap_env_steps == 0:
+            return None
+        frac = jnp.clip(step_count.astype(jnp.float32) * self.num_envs / p.feedback_cap_env_steps, 0.0, 1.0)
+        return p.feedback_cap_start_n + (p.feedback_force_n[1] - p.feedback_cap_start_n) * frac
+
     def reset(self, rng: jax.Array, step_count: jax.Array | int = 0, start_phase=None) -> State:
         """A new episode from the settled default pose (or, with probability
         episode.reference_init_prob, the reference state); the reference starts at `start_phase` s
@@ -309,7 +318,8 @@ class GuideDogEnv(Env):
         yaw = Q.yaw(rquat)
         handle_w = root + Q.rotate(rquat, jnp.asarray(self.handle_local))
         handle_v = self._handle_velocity(data.qpos, data.qvel)
-        f_handle = self.perturber.handle_force(ex.perturb, yaw, handle_w[:2], handle_v[:2])
+        f_handle = self.perturber.handle_force(ex.perturb, yaw, handle_w[:2], handle_v[:2],
+                                               cap=self._feedback_cap(ex.step_count))
         com_w = root + Q.rotate(rquat, jnp.asarray(self.harness_com_local))
         xfrc = jnp.zeros((self.mj_model.nbody, 6)).at[self.spec.harness_body].add(
             perturbations.wrench_at_point(f_handle, handle_w, com_w))

@@ -203,9 +203,11 @@ class Perturber:
         return PerturbState(gait=gait, push=push, feedback=feedback)
 
     # ------------------------------------------------------------------ forces of the current state
-    def handle_force(self, ps: PerturbState, yaw: jax.Array, handle_xy=None, handle_vel_xy=None) -> jax.Array:
+    def handle_force(self, ps: PerturbState, yaw: jax.Array, handle_xy=None, handle_vel_xy=None,
+                     cap=None) -> jax.Array:
         """(3,) world-frame force at the harness handle (N): gait + feedback. The reactive
-        feedback model needs the handle's position and velocity (world x, y)."""
+        feedback model needs the handle's position and velocity (world x, y); `cap` (N) replaces
+        its force cap feedback_force_n[1] (the env's cap curriculum)."""
         f = jnp.zeros(3)
         if self.gait_on:
             from ..gait import force_at
@@ -218,7 +220,8 @@ class Perturber:
                 c = self.cfg
                 fxy = c.feedback_stiffness * (fb.hand_pos - handle_xy) + c.feedback_damping * (fb.hand_vel - handle_vel_xy)
                 n = jnp.linalg.norm(fxy)
-                fxy = fxy * jnp.minimum(1.0, c.feedback_force_n[1] / jnp.maximum(n, 1e-6))
+                cap_n = c.feedback_force_n[1] if cap is None else cap
+                fxy = fxy * jnp.minimum(1.0, cap_n / jnp.maximum(n, 1e-6))
                 f = f + jnp.where(fb.interval.active, jnp.concatenate([fxy, jnp.zeros(1)]), 0.0)
             else:
                 ramp = jnp.clip((fb.interval.elapsed + 1) * self.ctrl_dt / max(self.cfg.feedback_ramp_s, 1e-6), 0, 1)
