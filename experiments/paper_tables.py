@@ -227,7 +227,6 @@ def train_all(args) -> dict:
     """Train what is missing; returns {run_name: info} for every variant x seed."""
     runs_dir = Path(args.runs_dir)
     logs = runs_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
     todo, info = [], {}
     for seed in args.seeds:  # seed-major: a variant's first seed compiles, the later ones reuse the cache
         for v in VARIANTS:
@@ -255,6 +254,7 @@ def train_all(args) -> dict:
                         "command": " ".join(shlex.quote(c) for c in cmd[1:])}
 
     if todo:
+        logs.mkdir(parents=True, exist_ok=True)  # only when something trains: --no-train writes nothing there
         print(f"training {len(todo)} run(s), {args.jobs} at a time, into {runs_dir}", flush=True)
         with ThreadPoolExecutor(max(1, args.jobs)) as pool:
             for name, i in pool.map(one, todo):
@@ -471,6 +471,7 @@ def main(argv=None) -> int:
     walls += (f"training wall time per run {min(train_walls):.0f}-{max(train_walls):.0f} s (each run's "
              f"final_eval.json; sum {sum(train_walls):.0f} s)" if train_walls else "training wall times unknown")
 
+    reused_note = "".join(f", {v} seed {sd} from `{d}`" for (v, sd), d in sorted(a.run_overrides.items()))
     tiny_note = ""
     if a.tiny or a.preset != "gpu":
         tiny_note = (f"\n**These are tiny {a.preset}-preset numbers ({', '.join(map(str, train_steps))} env steps per "
@@ -490,7 +491,7 @@ def main(argv=None) -> int:
         f"`{os.environ.get('XLA_FLAGS', '')}`.\n\n"
         f"Training: preset `{a.preset}`, env steps per run {', '.join(map(str, train_steps)) or 'n/a'}, seeds "
         f"{', '.join(map(str, a.seeds))}, `--set` {' '.join(a.sets) or '(none)'}; {n_now} run(s) trained by this "
-        f"command, the others reused from `{a.runs_dir}`; {walls}; this command's training phase "
+        f"command, the others reused from `{a.runs_dir}`{reused_note}; {walls}; this command's training phase "
         f"{t_trained - t_start:.0f} s wall ({a.jobs} at a time).\n\n"
         f"Evaluation: `mjx_guidedog.evaluate.evaluate_policy`, {a.episodes} episodes x {a.eval_steps} control steps "
         f"({a.eval_steps * 0.033:.1f} s) per policy, deterministic policy, evaluation seed {a.eval_seed} (the same "
