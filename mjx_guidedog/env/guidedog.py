@@ -235,11 +235,16 @@ class GuideDogEnv(Env):
         return jnp.concatenate(parts).astype(jnp.float32)
 
     # ------------------------------------------------------------------------------------ reset
+    def _curriculum_progress(self, step_count, env_steps: int) -> jax.Array:
+        """Fraction in [0, 1] of a curriculum of `env_steps` env steps in all: each env's own
+        step_count x num_envs (every env steps once per control step)."""
+        return jnp.clip(step_count.astype(jnp.float32) * self.num_envs / env_steps, 0.0, 1.0)
+
     def _episode_limit(self, step_count) -> jax.Array:
         e = self.cfg.episode
         if not e.curriculum:
             return jnp.asarray(e.max_steps, jnp.int32)
-        p = jnp.clip(step_count.astype(jnp.float32) * self.num_envs / e.curriculum_env_steps, 0.0, 1.0)
+        p = self._curriculum_progress(step_count, e.curriculum_env_steps)
         return jnp.round(e.curriculum_start + (e.max_steps - e.curriculum_start) * p ** 3).astype(jnp.int32)
 
     def _feedback_cap(self, step_count):
@@ -248,7 +253,7 @@ class GuideDogEnv(Env):
         p = self.cfg.perturb
         if p.feedback_cap_env_steps == 0:
             return None
-        frac = jnp.clip(step_count.astype(jnp.float32) * self.num_envs / p.feedback_cap_env_steps, 0.0, 1.0)
+        frac = self._curriculum_progress(step_count, p.feedback_cap_env_steps)
         return p.feedback_cap_start_n + (p.feedback_force_n[1] - p.feedback_cap_start_n) * frac
 
     def reset(self, rng: jax.Array, step_count: jax.Array | int = 0, start_phase=None) -> State:

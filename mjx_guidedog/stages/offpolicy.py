@@ -156,6 +156,23 @@ class MeshParallel:
         base = jax.lax.axis_index(self.axis) * self.local_envs if self.axis else 0
         return base + jnp.arange(self.local_envs)
 
+    def _env_keys(self, k):
+        """One key per env of this device, folded from its global index: the same draws whether
+        the envs sit on one device or are split over several."""
+        return jax.vmap(lambda i: jax.random.fold_in(k, i))(self._env_ids())
+
+    @staticmethod
+    def _uniform_actions(keys, dim: int):
+        """Uniform random actions in [-1, 1]^dim, one per key (the warm-up's exploration)."""
+        return jax.vmap(lambda kk: jax.random.uniform(kk, (dim,), minval=-1.0, maxval=1.0))(keys)
+
+    @staticmethod
+    def _env_major(trs):
+        """(steps, envs, ...) scan outputs -> (envs x steps, ...) rows, each env's steps together:
+        the same rows land in the same places of the replay buffer whether the envs sit on one
+        device or are split over several."""
+        return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:]), trs)
+
     def _tot(self, x):
         """Sum over the devices (identity on one)."""
         return jax.lax.psum(x, self.axis) if self.axis else x
@@ -244,13 +261,12 @@ class OffPolicyTrainer(MeshParallel):
     def _iterate(self, ts: TrainState, random: bool, learn: bool):
         env, agent, l = self.env, self.agent, self.loop
         key, k_collect, k_update = jax.random.split(ts.key, 3)
-        ids = self._env_ids()
 
         def env_step(carry, k):
             state, cls_carry = carry
-            keys = jax.vmap(lambda i: jax.random.fold_in(k, i))(ids)  # per env: sharding-invariant
+            keys = self._env_keys(k)
             if random:
-                a = jax.vmap(lambda kk: jax.random.uniform(kk, (self.act_dim,), minval=-1.0, maxval=1.0))(keys)
+                a = self._uniform_actions(keys, self.act_dim)
             else:
                 a = agent.explore_per_env(ts.agent.actor, nz.normalize(ts.norm, state.obs), keys)
             nxt = jax.vmap(env.step)(state, a)
@@ -270,9 +286,7 @@ class OffPolicyTrainer(MeshParallel):
 
         (env_state, cls_carry), (trs, ms) = jax.lax.scan(env_step, (ts.env, ts.cls_carry),
                                                          jax.random.split(k_collect, l.steps_per_iter))
-        # env-major order (each env's steps together): the same rows land in the same places of the
-        # buffer whether the envs sit on one device or are split over several
-        flat = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:]), trs)
+        flat = self._env_major(trs)
         norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze), self.axis)
         buffer = replay.insert(ts.buffer, flat)
         tot, avg = self._tot, self._avg

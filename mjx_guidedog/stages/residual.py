@@ -212,15 +212,15 @@ class ResidualTrainer(MeshParallel):
         env, agent, l, c = self.env, self.agent, self.loop, self.cfg
         key, k_collect, k_update, k_cls = jax.random.split(ts.key, 4)
         cls_params = ts.cls.params
-        ids = self._env_ids()  # (shapes below are this device's share: E = its envs, W = its windows)
+        # (shapes below are this device's share: E = its envs, W = its windows)
 
         def env_step(carry, k):
             state, cls_carry, fring, lring, age = carry
             prob = state.info["env"].classifier
             res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob)
-            keys = jax.vmap(lambda i: jax.random.fold_in(k, i))(ids)  # per env: sharding-invariant
+            keys = self._env_keys(k)
             if random:
-                delta = jax.vmap(lambda kk: jax.random.uniform(kk, (12,), minval=-1.0, maxval=1.0))(keys)
+                delta = self._uniform_actions(keys, self.act_dim)
             else:
                 delta = agent.explore_per_env(ts.agent.actor, nz.normalize(ts.norm, res_obs), keys)
             a = compose(a_base, delta, prob, c.residual_scale, c.gate_by_classifier)
@@ -247,8 +247,7 @@ class ResidualTrainer(MeshParallel):
         carry0 = (ts.env, ts.cls_carry, ts.feat_ring, ts.label_ring, ts.age)
         (env_state, cls_carry, fring, lring, age), (trs, ms) = jax.lax.scan(
             env_step, carry0, jax.random.split(k_collect, l.steps_per_iter))
-        # env-major rows, as in OffPolicyTrainer: the same buffer layout on one or several devices
-        flat = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:]), trs)
+        flat = self._env_major(trs)
         norm = nz.update(ts.norm, flat.obs, float(l.normalizer_freeze), self.axis)
         buffer = replay.insert(ts.buffer, flat)
         # labelled windows from the same rollouts (the last T steps of every env)
