@@ -25,6 +25,11 @@ def _pct(x):
     return "-" if x is None else f"{100 * x:.2f}%"
 
 
+def _people(slots: list[str]) -> str:
+    ids = list(dict.fromkeys(slots))
+    return ", ".join(ids) if len(ids) <= 10 else f"{', '.join(ids[:8])}, ... {ids[-1]} ({len(ids)} people)"
+
+
 def _row(name, m_train, m_test):
     cells = [name]
     for m in (m_train, m_test):
@@ -63,6 +68,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     res = json.loads((args.run_dir / "results.json").read_text())
     out_dir = args.out.parent
+    out_dir.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(args.run_dir / "confusion.png", out_dir / "classifier_confusion.png")
     shutil.copyfile(args.run_dir / "accuracy_vs_window.png", out_dir / "classifier_window_length.png")
     L = res["window"]
@@ -111,6 +117,31 @@ def main(argv=None):
         "|" + "---|" * len(res["lstm"]["test"]["per_kind_accuracy"]),
         "| " + " | ".join(_pct(v) for v in res["lstm"]["test"]["per_kind_accuracy"].values()) + " |",
         "",
+    ]
+    per_person = {s: res["lstm"][s].get("per_person_gait_accuracy") for s in ("test", "seen", "train")}
+    if per_person["test"]:
+        lines += ["Accuracy on the gait and gait+push windows per person (test: held-out people):", "",
+                  "| set | " + " | ".join(f"{p}" for p in per_person["test"]) + " |",
+                  "|---|" + "---|" * len(per_person["test"]),
+                  "| test | " + " | ".join(_pct(v) for v in per_person["test"].values()) + " |", ""]
+    if "seen" in res["lstm"]:
+        seen = res["lstm"]["seen"]
+        lines += [
+            "New rollouts of the training people (the \"seen\" set: training people, fresh seeds,",
+            "`data.seen_windows`) tell new people from new rollouts apart:", "",
+            "| set | gait people | acc | prec | rec | " + " | ".join(seen["per_kind_accuracy"]) + " |",
+            "|---|---|---|---|---|" + "---|" * len(seen["per_kind_accuracy"]),
+        ]
+        for split in ("train", "seen", "test"):
+            m, h = res["lstm"][split], res["datasets"][split]["header"]
+            lines.append(f"| {split} | {h['gait_split']} | {_pct(m['accuracy'])} | {_pct(m['precision'])} | "
+                         f"{_pct(m['recall'])} | " + " | ".join(_pct(m["per_kind_accuracy"].get(k)) for k in seen["per_kind_accuracy"]) + " |")
+        if per_person["seen"]:
+            worst = sorted(per_person["seen"].items(), key=lambda kv: kv[1])[:3]
+            lines += ["", "Seen people with the lowest gait-window accuracy: "
+                      + ", ".join(f"{p} {_pct(v)}" for p, v in worst) + "."]
+        lines.append("")
+    lines += [
         "![confusion](classifier_confusion.png)",
         "",
         "## Accuracy vs window length",
@@ -131,10 +162,10 @@ def main(argv=None):
     kinds = [k for k in tr_h["counts"] if tr_h["counts"][k] or te_h["counts"].get(k)]
     lines += ["| split | windows | " + " | ".join(kinds) + " | people | seed stream | env steps | build s |",
               "|---|---|" + "---|" * len(kinds) + "---|---|---|---|"]
-    for split, h in (("train", tr_h), ("test", te_h)):
+    for split, h in ((s, res["datasets"][s]["header"]) for s in SPLITS if s in res["datasets"]):
         c = h["counts"]
         lines.append(f"| {split} | {sum(c.values())} | " + " | ".join(str(c.get(k, 0)) for k in kinds)
-                     + f" | {', '.join(dict.fromkeys(h['people']))} ({h['gait_split']}) | "
+                     + f" | {_people(h['people'])} ({h['gait_split']}) | "
                      f"fold_in(PRNGKey({h['seed']}), {h['rng_fold']}) | {h['env_steps']} | {h['wall_s']} |")
     lines += ["", "Rollouts per condition (train / test): env steps, episodes ended (falls and the "
               f"{res['config']['data']['episode_steps']}-step cap), candidate windows:", ""]

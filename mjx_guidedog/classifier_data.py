@@ -40,7 +40,8 @@ its share leaves the rest to the other group of its label and condition. Each co
 out in `chunk_steps` chunks until every group has its share of candidates and every label of the
 condition `oversample` x its share (or `max_chunks` is reached).
 Held-out: the test set is collected with gait_split "heldout" (people never seen in training) and a
-fresh PRNG stream (fold_in(PRNGKey(seed), 1) vs 0 for train).
+fresh PRNG stream (fold_in(PRNGKey(seed), 1) vs 0 for train). The optional "seen" set (seen_windows
+> 0) is the training people with another fresh stream (fold 2): new rollouts of known people.
 
 Magnitude and duration overlap: pushes are drawn from PerturbConfig.push_force_n (default 5-40 N)
 and, for collection, on for U(push_on_s) = 0.1-6 s: the env's own push durations (0.1-1.5 s) plus
@@ -85,6 +86,7 @@ from .agents.classifier import FEATURE_DIMS, step_features
 from .config import to_dict
 from .errors import GuidedogInputError
 
+SPLITS = ("train", "test", "seen")  # index = the split's PRNG fold
 FORMAT = "mjx_guidedog.classifier_dataset"
 VERSION = 1
 KINDS = ("none", "push", "gait", "feedback", "gait+push", "feedback+push")
@@ -136,6 +138,15 @@ class DataConfig:
     # The held-out test people are never augmented.
     gait_amps: tuple[float, ...] = (1.0,)
     gait_rates: tuple[float, ...] = (1.0,)
+    # Extra training people drawn from the project's gait model (gait.generate, the generator of
+    # gait_data/, at person indices past the files' so none is a held-out person): the held-out
+    # people's stride-time variability (3.1%, 3.5%) lies above all eight training people's
+    # (1.5-3.0%); more people cover the population the held-out ones come from. 0 = files only.
+    synthetic_people: int = 0
+    # Windows of a third set, "seen": the training people with fresh seeds (fold 2). Its accuracy
+    # beside the held-out people's separates generalising to new people from generalising to new
+    # rollouts of known people. 0 = not built.
+    seen_windows: int = 0
     # Reuse datasets written earlier (paths to .npz); "" = build (and save in the run directory)
     train_file: str = ""
     test_file: str = ""
@@ -159,6 +170,10 @@ class DataConfig:
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
                 return f"data.{name} must be [low, high] with 0 <= low <= high"
+        if self.synthetic_people < 0 or self.seen_windows < 0:
+            return "data.synthetic_people and data.seen_windows must be >= 0"
+        if self.seen_windows == 1:
+            return "data.seen_windows must be 0 (no seen set) or >= 2"
         if not self.gait_amps or not self.gait_rates or min(self.gait_amps) <= 0 or not all(
                 0.5 <= r <= 2.0 for r in self.gait_rates):
             return "data.gait_amps must be non-empty and > 0, data.gait_rates non-empty and in [0.5, 2]"
@@ -232,13 +247,31 @@ def augment_people(accel: list[np.ndarray], speed: list[np.ndarray], mass: list[
     return out_a, out_v, out_m, out_id
 
 
-def gait_banks(dt: float, amps=(1.0,), rates=(1.0,)) -> dict[str, tuple[object, list[str]]]:
+def synthetic_people(n: int, dt: float) -> tuple[list[np.ndarray], list[np.ndarray], list[float], list[str]]:
+    """n people from the gait model that wrote gait_data/ (its seed; person indices from the files'
+    count on, so each is a new person and none is held out), resampled to 1 / dt like load_bank.
+    Ids S11, S12, ... (S: synthetic, not in gait_data/)."""
+    from .gait import dsp
+    from .gait import generate as gen
+
+    out = ([], [], [], [])
+    for i in range(gen.N_PEOPLE, gen.N_PEOPLE + n):
+        t = gen.generate_person(gen.DEFAULT_SEED, i)
+        out[0].append(dsp.resample(t.accel, gen.FS, 1.0 / dt).astype(np.float32))
+        out[1].append(dsp.resample(t.speed, gen.FS, 1.0 / dt).astype(np.float32))
+        out[2].append(float(t.params.mass_kg))
+        out[3].append(f"S{i + 1:02d}")
+    return out
+
+
+def gait_banks(dt: float, amps=(1.0,), rates=(1.0,), synthetic: int = 0) -> dict[str, tuple[object, list[str]]]:
     """The "train" and "heldout" gait banks padded to one shape: people repeated cyclically up to
     the larger count (a uniform draw over the slots stays uniform over the people), samples
     zero-padded past each person's length (the bank wraps indices modulo the length). Same shapes
     let one compiled rollout serve both splits (the bank is an argument of `Collector.chunk`).
-    `amps` / `rates`: the training people's virtual variants (augment_people); the held-out people
-    are always as recorded. Returns {split: (GaitBank, person id of each slot)}."""
+    `amps` / `rates`: the training people's virtual variants (augment_people); `synthetic`: that many
+    model-drawn training people added before augmenting (synthetic_people); the held-out people are
+    always as recorded. Returns {split: (GaitBank, person id of each slot)}."""
     from . import gait
 
     raw = {}
@@ -248,6 +281,8 @@ def gait_banks(dt: float, amps=(1.0,), rates=(1.0,)) -> dict[str, tuple[object, 
         people = ([np.asarray(b.accel)[i, : L[i]] for i in range(len(ids))], [np.asarray(b.speed)[i, : L[i]] for i in range(len(ids))],
                   [float(x) for x in np.asarray(b.mass)], list(ids))
         if s == "train":
+            if synthetic:
+                people = tuple(a + b for a, b in zip(people, synthetic_people(synthetic, dt)))
             people = augment_people(*people, amps=amps, rates=rates)
         raw[s] = people
     P = max(len(r[3]) for r in raw.values())
@@ -400,22 +435,23 @@ def _select(cond: np.ndarray, kinds: np.ndarray, shares: dict, rng: np.random.Ge
 
 def build_split(cfg: DataConfig, env_cfg, split: str, act_factory: Callable | None = None,
                 collectors: dict | None = None, progress: bool = True) -> dict:
-    """Collect one split ("train" | "test") and return the dataset dict (see load_dataset).
+    """Collect one split and return the dataset dict (see load_dataset): "train" (training people,
+    fold 0), "test" (held-out people, fold 1) or "seen" (training people, fold 2, seen_windows).
 
     act_factory(env) -> batched act_fn; default: scripted (or the --init policy).
     `collectors` caches the compiled Collectors by condition across calls: the test split reuses
     the train split's compiles (the held-out gait bank is a same-shaped argument)."""
     from .progress import Progress
 
-    if split not in ("train", "test"):
-        raise ValueError(f"split must be train or test, got {split!r}")
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     if act_factory is None:
         act_factory = (lambda env: policy_controller(cfg.init, env)) if cfg.init else (
             lambda env: scripted_controller(env, cfg.blend))
     collectors = {} if collectors is None else collectors  # by condition; reused for both splits
-    gait_split = "train" if split == "train" else "heldout"
-    n_total = cfg.train_windows if split == "train" else cfg.test_windows
-    fold = 0 if split == "train" else 1
+    gait_split = "heldout" if split == "test" else "train"
+    n_total = {"train": cfg.train_windows, "test": cfg.test_windows, "seen": cfg.seen_windows}[split]
+    fold = SPLITS.index(split)
     base_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), fold)
     rng = np.random.default_rng([cfg.seed, fold])
     shares = _shares(n_total, cfg.conditions)
@@ -428,7 +464,7 @@ def build_split(cfg: DataConfig, env_cfg, split: str, act_factory: Callable | No
         ecfg = collection_env_config(env_cfg, cfg, cond, "train")  # the bank comes per chunk
         if cond not in collectors:
             if banks is None and cond in ("gait", "both"):
-                banks = gait_banks(ecfg.control.ctrl_dt, cfg.gait_amps, cfg.gait_rates)
+                banks = gait_banks(ecfg.control.ctrl_dt, cfg.gait_amps, cfg.gait_rates, cfg.synthetic_people)
             collectors[cond] = Collector(ecfg, cfg, act_factory, banks)
         col = collectors[cond]
         if col.uses_gait:

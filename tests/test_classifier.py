@@ -6,6 +6,7 @@ Compiled functions are shared through module fixtures (the env rollout is the ex
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -218,6 +219,26 @@ def test_gait_banks_augment_training_people_only():
     assert aug["train"][0].accel.shape == held.accel.shape  # one compiled rollout serves both
 
 
+def test_gait_banks_synthetic_people_join_the_training_bank_only():
+    from mjx_guidedog.gait import dsp
+    from mjx_guidedog.gait import generate as gen
+
+    plain, syn = cd.gait_banks(0.033), cd.gait_banks(0.033, synthetic=3)
+    files = list(dict.fromkeys(plain["train"][1]))
+    assert list(dict.fromkeys(syn["train"][1])) == files + ["S11", "S12", "S13"]
+    assert set(syn["heldout"][1]) == set(plain["heldout"][1])  # the test people as recorded
+    bank, ids = syn["train"]
+    j = ids.index("S12")  # person index 11 of the generator that wrote gait_data/
+    want = dsp.resample(gen.generate_person(gen.DEFAULT_SEED, 11).accel, gen.FS, 1 / 0.033)
+    n = int(bank.length[j])
+    assert n == len(want)
+    np.testing.assert_allclose(np.asarray(bank.accel[j, :n]), want, atol=1e-5)
+    for i, pid in enumerate(ids[: len(files)]):  # a new person, not a copy of a file's
+        m = min(n, int(bank.length[i]))
+        assert not np.allclose(np.asarray(bank.accel[i, :m]), np.asarray(bank.accel[j, :m]), atol=0.05), pid
+    assert bank.accel.shape == syn["heldout"][0].accel.shape  # one compiled rollout serves both
+
+
 # --------------------------------------------------------------------------------- the builder
 def _smoke_data():
     from mjx_guidedog.stages.classifier import PRESETS
@@ -277,6 +298,19 @@ def test_builder_balance_and_contents(built):
     assert not held & set(people)
     assert int(test["labels"].sum()) == cfg.test_windows // 2
     assert not np.array_equal(test["windows"][:8], data["windows"][:8])
+
+
+def test_seen_split_is_training_people_with_a_fresh_stream(built):
+    cfg, train, collectors = built[0], built[1], built[3]
+    seen = cd.build_split(dataclasses.replace(cfg, seen_windows=64), _smoke_data()[1], "seen",
+                          collectors=collectors, progress=False)
+    h = seen["header"]
+    assert h["gait_split"] == "train" and h["rng_fold"] == 2 and h["split"] == "seen"
+    assert h["people"] == train["header"]["people"]
+    assert len(seen["labels"]) == 64 and int(seen["labels"].sum()) == 32
+    assert not np.array_equal(seen["windows"][:8], train["windows"][:8])
+    with pytest.raises(ValueError, match="split must be one of"):
+        cd.build_split(cfg, _smoke_data()[1], "val", collectors=collectors, progress=False)
 
 
 def test_dataset_round_trip(built):
@@ -419,6 +453,11 @@ def test_cli_smoke_run(built, tmp_path):
     assert meta["window"] == 16 and clf.hidden_size(params) == 16
     res = json.loads((run_dir / "results.json").read_text())
     assert res["datasets"]["test"]["header"]["gait_split"] == "heldout"
+    from mjx_guidedog import gait
+
+    per_person = res["lstm"]["test"]["per_person_gait_accuracy"]
+    assert per_person and set(per_person) <= set(gait.bank_ids("heldout"))
+    assert all(0.0 <= v <= 1.0 for v in per_person.values())
     assert set(res["sweep"]) == {"8", "16"}
     assert (run_dir / "confusion.png").stat().st_size > 1000
     assert (run_dir / "accuracy_vs_window.png").stat().st_size > 1000

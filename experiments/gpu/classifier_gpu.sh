@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One device call: the classifier stage's gpu preset (2048 envs collecting, 20k LSTM updates),
+# One device call: the classifier stage's gpu preset (2048 envs collecting, 40k LSTM updates),
 # the robot driven by the committed pre-trained H100 policy (--init), then the results page.
 # Everything in one tarball under $OUT; whatever exists is packed if the stage runs out of time.
 set -u

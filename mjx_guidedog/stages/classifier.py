@@ -3,9 +3,10 @@
     python -m mjx_guidedog.train --stage classifier [--preset cpu|gpu|smoke] [--init POLICY]
 
 1. Datasets: `classifier_data.build_split` collects labelled joint-torque windows (train: training
-   people, seed stream 0; test: held-out people, seed stream 1) and saves them as
-   <run>/data/{train,test}.npz (or reads `data.train_file` / `data.test_file`). The test set must
-   show pushes overlapping the human force band (`data.min_overlap`).
+   people, seed stream 0; test: held-out people, seed stream 1; with data.seen_windows > 0 also
+   seen: training people, seed stream 2) and saves them as <run>/data/{train,test,seen}.npz (or
+   reads `data.train_file` / `data.test_file`). The test set must show pushes overlapping the
+   human force band (`data.min_overlap`).
 2. Main model: an LSTM over the last `model.window` steps of each window (agents/classifier.py),
    trained on the windows and their left-right mirror images (`train.mirror`), `train.updates`
    AdamW steps in lax.scan chunks, orbax checkpoints every `train.ckpt_every` updates (a rerun
@@ -151,12 +152,12 @@ def _data_matches(header: dict, cfg: Config) -> bool:
     return json.loads(json.dumps(want)) == have and header.get("env_config") == json.loads(json.dumps(to_dict(cfg.env)))
 
 
-def get_datasets(cfg: Config, run_dir: Path, progress: bool = True) -> tuple[dict, dict, dict]:
-    """(train, test, paths): read the given files, or the run's own if built for this config,
-    else build and save them."""
+def get_datasets(cfg: Config, run_dir: Path, progress: bool = True) -> tuple[dict, dict]:
+    """({split: dataset}, {split: path}) for train, test and (data.seen_windows > 0) seen: read the
+    given files, or the run's own if built for this config, else build and save them."""
     out, paths, collectors = {}, {}, {}
-    for split in ("train", "test"):
-        given = cfg.data.train_file if split == "train" else cfg.data.test_file
+    for split in ("train", "test") + (("seen",) if cfg.data.seen_windows else ()):
+        given = {"train": cfg.data.train_file, "test": cfg.data.test_file}.get(split, "")
         path = Path(given) if given else run_dir / "data" / f"{split}.npz"
         data = None
         if given:
@@ -184,7 +185,7 @@ def get_datasets(cfg: Config, run_dir: Path, progress: bool = True) -> tuple[dic
             raise GuidedogInputError(paths["test"], f"only {ov:.0%} of push windows lie in the human windows' "
                                      f"{what} band (data.min_overlap {cfg.data.min_overlap:.0%}): pushes would be "
                                      f"told from people by {what} alone")
-    return out["train"], out["test"], paths
+    return out, paths
 
 
 # --------------------------------------------------------------------------------- training
@@ -256,6 +257,12 @@ def evaluate(params, data: dict, length: int) -> dict:
     m = clf.binary_metrics(pred, data["labels"])
     m["per_kind_accuracy"] = {cd.KINDS[k]: float(np.mean(pred[data["kind"] == k] == data["labels"][data["kind"] == k]))
                               for k in range(len(cd.KINDS)) if np.any(data["kind"] == k)}
+    # gait windows per person (the bank's slots repeat people cyclically: group by id)
+    ids = np.asarray(data["header"].get("people") or ["?"], dtype=object)
+    has = data["person"] >= 0
+    who = ids[np.clip(data["person"][has], 0, len(ids) - 1)]
+    ok = pred[has] == data["labels"][has]
+    m["per_person_gait_accuracy"] = {str(p): float(np.mean(ok[who == p])) for p in dict.fromkeys(who)}
     return m
 
 
@@ -362,7 +369,8 @@ def run(cfg: Config, run_dir: Path, progress: bool = True) -> int:
     _check(cfg)
     t_start = time.time()
     load_start = [round(x, 2) for x in os.getloadavg()]  # the dev machine is shared: timings depend on it
-    train, test, paths = get_datasets(cfg, run_dir, progress)
+    sets, paths = get_datasets(cfg, run_dir, progress)
+    train, test = sets["train"], sets["test"]
     t_data = time.time() - t_start
     mgr_dir = run_dir / "checkpoints"
     resume = mgr_dir.is_dir() and ckpt.manager(run_dir).latest_step() is not None
@@ -370,9 +378,9 @@ def run(cfg: Config, run_dir: Path, progress: bool = True) -> int:
     try:
         L = cfg.model.window
         ts, info = train_model(cfg, train, L, cfg.train.updates, run_dir, logger, progress)
-        res = {"window": L, "lstm": {"train": evaluate(ts.params, train, L), "test": evaluate(ts.params, test, L)},
+        res = {"window": L, "lstm": {s: evaluate(ts.params, d, L) for s, d in sets.items()},
                "baseline": baselines(train, test, L)}
-        final = {f"{s}/{k}": res["lstm"][s][k] for s in ("train", "test") for k in ("accuracy", "precision", "recall", "f1")}
+        final = {f"{s}/{k}": res["lstm"][s][k] for s in sets for k in ("accuracy", "precision", "recall", "f1")}
         b = res["baseline"][res["baseline"]["best"]]
         final.update({f"baseline/{s}/{k}": b[s][k] for s in ("train", "test") for k in ("accuracy", "precision", "recall")})
         t_sweep0 = time.time()
@@ -401,7 +409,7 @@ def run(cfg: Config, run_dir: Path, progress: bool = True) -> int:
                parameters=clf.num_parameters(ts.params), train_info=info,
                datasets={s: {"path": str(p), "header": {k: v for k, v in d["header"].items()
                                                          if k not in ("data_config", "env_config")}}
-                         for s, p, d in (("train", paths["train"], train), ("test", paths["test"], test))},
+                         for s, (p, d) in ((s, (paths[s], sets[s])) for s in sets)},
                timing_s={"data": round(t_data, 1), "main_model": round(info["train_s"], 1),
                          "sweep": round(time.time() - t_sweep0, 1), "total": round(time.time() - t_start, 1)},
                machine={"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
