@@ -16,6 +16,7 @@ import shutil
 from pathlib import Path
 
 from mjx_guidedog import config as config_lib
+from mjx_guidedog.classifier_data import SPLITS
 from mjx_guidedog.stages import classifier as stage
 
 HERE = Path(__file__).resolve().parent
@@ -90,7 +91,8 @@ def main(argv=None):
         "",
         "```",
         command_for(res, str(args.run_dir)),
-        f"python experiments/classifier_report.py {args.run_dir} --machine \"{args.machine}\"",
+        f"python experiments/classifier_report.py {args.run_dir} --machine {shlex.quote(args.machine)}"
+        + ("" if args.out == HERE / "classifier_results.md" else f" --out {shlex.quote(str(args.out))}"),
         "```",
         "",
         f"## Accuracy (window {L} control steps = {L * dt:.2f} s; test = held-out people, fresh seeds)",
