@@ -141,7 +141,9 @@ class DataConfig:
     # Extra training people drawn from the project's gait model (gait.generate, the generator of
     # gait_data/, at person indices past the files' so none is a held-out person): the held-out
     # people's stride-time variability (3.1%, 3.5%) lies above all eight training people's
-    # (1.5-3.0%); more people cover the population the held-out ones come from. 0 = files only.
+    # (1.5-3.0%), so more people might cover the population the held-out ones come from. Measured
+    # on the cpu preset, 56 of them do not help (86.2% vs 86.5% held-out; the error is new
+    # rollouts, not new people: experiments/results/classifier_cpu_synthetic_people/). 0 = files only.
     synthetic_people: int = 0
     # Windows of a third set, "seen": the training people with fresh seeds (fold 2). Its accuracy
     # beside the held-out people's separates generalising to new people from generalising to new
