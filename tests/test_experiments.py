@@ -221,3 +221,22 @@ def test_feedback_tolerance_tiny(tmp_path):
     assert _png_ok(out / "feedback_tolerance.png")
     r = _script("feedback_tolerance.py", "--caps", "0", "--policy", "x=nope.msgpack")
     assert r.returncode != 0 and "--caps" in r.stderr
+
+
+def test_classifier_scaling_table_and_plot(tmp_path):
+    """The scaling page from the committed CPU classifier runs: sorted by env steps, the seen set
+    shown where a run has one, a clear error for a folder without results."""
+    res = EXP / "results"
+    runs = [res / "classifier_cpu_more_rollouts" / "x4", res / "classifier_cpu_features"]
+    r = _script("classifier_scaling.py", *runs, "--out", tmp_path / "s", timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = _rows((tmp_path / "s" / "scaling.md").read_text())[1:]  # past the header
+    assert len(rows) == 2
+    steps = [int(row[0].replace(",", "")) for row in rows]
+    assert steps == sorted(steps)
+    want = json.loads((runs[0] / "results.json").read_text())["lstm"]
+    assert rows[1][2:5] == [f"{100 * want[s]['accuracy']:.2f}%" for s in ("train", "seen", "test")]
+    assert rows[0][3] == "-"  # no seen set in that run
+    assert _png_ok(tmp_path / "s" / "scaling.png")
+    r = _script("classifier_scaling.py", tmp_path, "--out", tmp_path / "bad", timeout=300)
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and not (tmp_path / "bad").exists()
