@@ -311,6 +311,15 @@ def test_seen_split_is_training_people_with_a_fresh_stream(built):
     assert not np.array_equal(seen["windows"][:8], train["windows"][:8])
     with pytest.raises(ValueError, match="split must be one of"):
         cd.build_split(cfg, _smoke_data()[1], "val", collectors=collectors, progress=False)
+    # asking a finished run for a seen set keeps its train/test sets; the seen set's size matters to it
+    from mjx_guidedog.stages import classifier as stage
+
+    run_cfg = dataclasses.replace(stage.PRESETS["smoke"], data=dataclasses.replace(cfg, seen_windows=64))
+    assert stage._data_matches(train["header"], run_cfg) and stage._data_matches(h, run_cfg)
+    bigger = dataclasses.replace(run_cfg, data=dataclasses.replace(cfg, seen_windows=128))
+    assert stage._data_matches(train["header"], bigger) and not stage._data_matches(h, bigger)
+    other = dataclasses.replace(run_cfg, data=dataclasses.replace(cfg, synthetic_people=2))
+    assert not stage._data_matches(train["header"], other)
 
 
 def test_dataset_round_trip(built):

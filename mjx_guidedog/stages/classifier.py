@@ -146,10 +146,14 @@ def _check(cfg: Config):
 
 # ----------------------------------------------------------------------------------- datasets
 def _data_matches(header: dict, cfg: Config) -> bool:
-    want = to_dict(dataclasses.replace(cfg.data, train_file="", test_file=""))
+    # the file paths never matter; the seen set's size matters only to the seen set (adding one to
+    # a finished run does not rebuild its train and test sets)
+    ignore = {"train_file": "", "test_file": ""} | ({} if header.get("split") == "seen" else {"seen_windows": 0})
+    want = to_dict(dataclasses.replace(cfg.data, **ignore))
     have = dict(header.get("data_config", {}))
-    have.update(train_file="", test_file="")
-    return json.loads(json.dumps(want)) == have and header.get("env_config") == json.loads(json.dumps(to_dict(cfg.env)))
+    have.update(ignore)
+    same = lambda a, b: json.loads(json.dumps(a)) == json.loads(json.dumps(b))  # noqa: E731 (tuples == lists)
+    return same(want, have) and same(header.get("env_config"), to_dict(cfg.env))
 
 
 def get_datasets(cfg: Config, run_dir: Path, progress: bool = True) -> tuple[dict, dict]:
@@ -409,7 +413,7 @@ def run(cfg: Config, run_dir: Path, progress: bool = True) -> int:
                parameters=clf.num_parameters(ts.params), train_info=info,
                datasets={s: {"path": str(p), "header": {k: v for k, v in d["header"].items()
                                                          if k not in ("data_config", "env_config")}}
-                         for s, (p, d) in ((s, (paths[s], sets[s])) for s in sets)},
+                         for s, d in sets.items() for p in (paths[s],)},
                timing_s={"data": round(t_data, 1), "main_model": round(info["train_s"], 1),
                          "sweep": round(time.time() - t_sweep0, 1), "total": round(time.time() - t_start, 1)},
                machine={"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
