@@ -240,3 +240,28 @@ def test_classifier_scaling_table_and_plot(tmp_path):
     assert _png_ok(tmp_path / "s" / "scaling.png")
     r = _script("classifier_scaling.py", tmp_path, "--out", tmp_path / "bad", timeout=300)
     assert r.returncode == 2 and r.stderr.startswith("error: ") and not (tmp_path / "bad").exists()
+
+
+CLASSIFIER = EXP / "results" / "classifier_gpu_h100_features" / "classifier.msgpack"
+
+
+@pytest.mark.skipif(not CLASSIFIER.is_file(), reason="no committed classifier")
+def test_classifier_generalisation_tiny(tmp_path):
+    """The committed classifier on two tiny fresh sets: the seen set holds the training people on
+    seed stream 2, the test set the held-out people on stream 1; accuracies are real numbers."""
+    out = tmp_path / "gen"
+    r = _script("classifier_generalisation.py", "--classifier", CLASSIFIER, "--windows", 16,
+                "--set", "data.num_envs=16", "--set", "data.chunk_steps=100", "--set", "data.max_chunks=6",
+                "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    blob = json.loads((out / "generalisation.json").read_text())
+    from mjx_guidedog import gait
+
+    seen, test = blob["sets"]["seen"], blob["sets"]["test"]
+    assert seen["rng_fold"] == 2 and set(seen["people"]) == set(gait.bank_ids("train"))
+    assert test["rng_fold"] == 1 and set(test["people"]) == set(gait.bank_ids("heldout"))
+    for s in (seen, test):
+        assert s["windows"] == 16 and 0.0 <= s["metrics"]["accuracy"] <= 1.0
+    assert len(_rows((out / "generalisation.md").read_text())) == 3
+    r = _script("classifier_generalisation.py", "--classifier", tmp_path / "none.msgpack", "--out-dir", tmp_path / "x")
+    assert r.returncode == 2 and "classifier file not found" in r.stderr and not (tmp_path / "x").exists()
