@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -66,8 +67,9 @@ def main(argv=None) -> int:
             "classifier_test_accuracy": meta.get("test_accuracy"), "overrides": args.sets, "windows": args.windows,
             "machine": args.machine, "wall_s": round(time.time() - t0, 1), "sets": out}
     kinds = list(out["test"]["metrics"]["per_kind_accuracy"])
-    cmd = ("python experiments/classifier_generalisation.py --classifier " + str(args.classifier) + f" --windows {args.windows}"
-           + "".join(f" --set {s}" for s in args.sets) + f" --out-dir {args.out_dir}")
+    cmd = shlex.join(["python", "experiments/classifier_generalisation.py", "--classifier", str(args.classifier),
+                      "--windows", str(args.windows), *[x for s in args.sets for x in ("--set", s)],
+                      "--out-dir", str(args.out_dir)])  # pastes into a shell as it stands
     lines = ["# Classifier on new rollouts: seen people vs held-out people", "",
              f"Command: `{cmd}`", "",
              f"Machine: {args.machine}; {blob['wall_s']} s. Classifier: `{args.classifier}` (window {meta['window']}, "

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -52,7 +53,7 @@ def main(argv=None) -> int:
     points = sorted((load(a) for a in args.runs), key=lambda q: q["env_steps"])
     kinds = list(dict.fromkeys(k for q in points for k in q["per_kind"]))
     lines = ["# Classifier accuracy vs rollout data", "",
-             "`python experiments/classifier_scaling.py " + " ".join(args.runs) + f" --out {args.out}`", "",
+             "`" + shlex.join(["python", "experiments/classifier_scaling.py", *args.runs, "--out", str(args.out)]) + "`", "",
              "| train env steps | train windows | train | seen | held-out | " + " | ".join(f"held-out {k}" for k in kinds)
              + " | data settings | results |",
              "|---|---|---|---|---|" + "---|" * len(kinds) + "---|---|"]
