@@ -120,7 +120,7 @@ def main(argv=None):
         "| " + " | ".join(_pct(v) for v in res["lstm"]["test"]["per_kind_accuracy"].values()) + " |",
         "",
     ]
-    per_person = {s: res["lstm"][s].get("per_person_gait_accuracy") for s in ("test", "seen", "train")}
+    per_person = {s: res["lstm"].get(s, {}).get("per_person_gait_accuracy") for s in ("test", "seen")}
     if per_person["test"]:
         lines += ["Accuracy on the gait and gait+push windows per person (test: held-out people):", "",
                   "| set | " + " | ".join(f"{p}" for p in per_person["test"]) + " |",

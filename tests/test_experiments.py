@@ -265,3 +265,22 @@ def test_classifier_generalisation_tiny(tmp_path):
     assert len(_rows((out / "generalisation.md").read_text())) == 3
     r = _script("classifier_generalisation.py", "--classifier", tmp_path / "none.msgpack", "--out-dir", tmp_path / "x")
     assert r.returncode == 2 and "classifier file not found" in r.stderr and not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("run", ["classifier_cpu_features", "classifier_cpu_more_rollouts/x4"])
+def test_classifier_report_with_and_without_a_seen_set(tmp_path, run):
+    """The results page from a committed run's results.json: the seen-set table appears exactly
+    when the run built a seen set (runs made before it existed, and the default, have none)."""
+    src = EXP / "results" / run
+    (tmp_path / "run").mkdir()
+    shutil.copy(src / "results.json", tmp_path / "run" / "results.json")
+    shutil.copy(src / "classifier_confusion.png", tmp_path / "run" / "confusion.png")
+    shutil.copy(src / "classifier_window_length.png", tmp_path / "run" / "accuracy_vs_window.png")
+    out = tmp_path / "page" / "classifier_results.md"
+    r = _script("classifier_report.py", tmp_path / "run", "--out", out, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    md = out.read_text()
+    lstm = json.loads((src / "results.json").read_text())["lstm"]
+    assert ("| seen | train |" in md) == ("seen" in lstm)
+    # per-person accuracy came with the seen set; older results.json files lack it
+    assert ("windows per person" in md) == ("per_person_gait_accuracy" in lstm["test"])
