@@ -32,11 +32,9 @@ from mjx_guidedog.agents import classifier as clf  # noqa: E402
 from mjx_guidedog.errors import GuidedogInputError, cli_main  # noqa: E402
 from mjx_guidedog.stages import classifier as stage  # noqa: E402
 
+from classifier_report import _pct  # noqa: E402  (experiments/ is this script's folder)
+
 SETS = ("seen", "test")
-
-
-def _pct(x):
-    return "-" if x is None else f"{100 * x:.2f}%"
 
 
 @cli_main

@@ -23,6 +23,8 @@ sys.path.insert(0, str(HERE.parent))
 from mjx_guidedog.errors import GuidedogInputError, cli_main  # noqa: E402
 from mjx_guidedog.metrics import save_figure  # noqa: E402
 
+from classifier_report import _pct  # noqa: E402  (experiments/ is this script's folder)
+
 SETS = ("train", "seen", "test")
 
 
@@ -57,10 +59,9 @@ def main(argv=None) -> int:
              "| train env steps | train windows | train | seen | held-out | " + " | ".join(f"held-out {k}" for k in kinds)
              + " | data settings | results |",
              "|---|---|---|---|---|" + "---|" * len(kinds) + "---|---|"]
-    pct = lambda x: "-" if x is None else f"{100 * x:.2f}%"  # noqa: E731
     for q in points:
-        lines.append(f"| {q['env_steps']:,} | {q['windows']:,} | " + " | ".join(pct(q["acc"].get(s)) for s in SETS)
-                     + " | " + " | ".join(pct(q["per_kind"].get(k)) for k in kinds)
+        lines.append(f"| {q['env_steps']:,} | {q['windows']:,} | " + " | ".join(_pct(q["acc"].get(s)) for s in SETS)
+                     + " | " + " | ".join(_pct(q["per_kind"].get(k)) for k in kinds)
                      + " | " + ", ".join(f"{k} {v}" for k, v in q["data"].items()) + f" | `{q['path']}` |")
     import matplotlib
 
