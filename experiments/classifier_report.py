@@ -143,13 +143,15 @@ def main(argv=None):
             lines += ["", "Seen people with the lowest gait-window accuracy: "
                       + ", ".join(f"{p} {_pct(v)}" for p, v in worst) + "."]
         lines.append("")
+    n_sweep = res["config"]["train"]["sweep_updates"]
     lines += [
         "![confusion](classifier_confusion.png)",
         "",
         "## Accuracy vs window length",
         "",
-        f"Separate models ({res['config']['train']['sweep_updates']} updates each) on the last L steps of the",
-        "same windows; the clip's stride is marked.",
+        (f"Separate models ({n_sweep} updates each) on the last L steps of the same windows; the clip's "
+         "stride is marked." if n_sweep else "No LSTM per length (train.sweep_updates = 0): the magnitude "
+         "baseline only, on the last L steps of the same windows; the clip's stride is marked."),
         "",
         "| L (steps) | L (s) | LSTM train | LSTM test | baseline train | baseline test |",
         "|---|---|---|---|---|---|",

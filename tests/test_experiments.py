@@ -267,7 +267,7 @@ def test_classifier_generalisation_tiny(tmp_path):
     assert r.returncode == 2 and "classifier file not found" in r.stderr and not (tmp_path / "x").exists()
 
 
-@pytest.mark.parametrize("run", ["classifier_cpu_features", "classifier_cpu_more_rollouts/x4"])
+@pytest.mark.parametrize("run", ["classifier_cpu_features", "classifier_cpu_more_rollouts/x4", "classifier_gpu_h100_2x_rollouts"])
 def test_classifier_report_with_and_without_a_seen_set(tmp_path, run):
     """The results page from a committed run's results.json: the seen-set table appears exactly
     when the run built a seen set (runs made before it existed, and the default, have none)."""
@@ -284,3 +284,6 @@ def test_classifier_report_with_and_without_a_seen_set(tmp_path, run):
     assert ("| seen | train |" in md) == ("seen" in lstm)
     # per-person accuracy came with the seen set; older results.json files lack it
     assert ("windows per person" in md) == ("per_person_gait_accuracy" in lstm["test"])
+    # a run without the per-length LSTMs says so instead of "separate models (0 updates each)"
+    swept = json.loads((src / "results.json").read_text())["config"]["train"]["sweep_updates"] > 0
+    assert ("Separate models (" in md) == swept and ("No LSTM per length" in md) == (not swept)

@@ -10,6 +10,7 @@ BASE=${BASE:-experiments/results/pretrain_gpu_h100_random_rsi/policy.msgpack}
 CLS=${CLS:-experiments/results/classifier_gpu_h100_features/classifier.msgpack}
 RUN=/tmp/residual-gpu-s0
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > /tmp/device.txt
+python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >> /tmp/device.txt
 timeout ${LIMIT:-560} python3 -m mjx_guidedog.train --stage residual --preset gpu --init $BASE --classifier $CLS \
   --workdir $RUN --set train.max_wall_s=${WALL:-330} --set train.checkpoint_buffer=false ${SETS:-} > /tmp/residual.log 2>&1
 echo "residual exit $? at ${SECONDS}s" >> /tmp/residual.log
