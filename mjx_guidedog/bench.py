@@ -7,7 +7,8 @@
     python -m mjx_guidedog.bench redq [--batches 512,4096,16384] [--heads 10] [--out FILE]
         critic updates/s and gradient samples/s (batch x updates/s) of one REDQ critic update
         (target from M = 2 heads, regression of all N heads, Polyak), the vmapped stacked
-        ensemble vs a Python loop over per-head jitted updates, in the same run.
+        ensemble vs a Python loop over per-head jitted updates, in the same run, with the update's
+        dense-layer FLOPs and the TFLOP/s each path reaches.
 Timings: warm-up call first (compile excluded), then the median of repeated timed calls, each
 ended with block_until_ready.
 """
@@ -110,6 +111,23 @@ def env_table(rows, compile_s, device: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------- redq
+def _mlp_flops(sizes: list[int]) -> int:
+    """Multiply-add FLOPs (2 per weight) of one forward pass of one sample through dense layers."""
+    return sum(2 * a * b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def critic_update_flops(heads: int, batch: int, obs_dim: int, act_dim: int, critic_hidden, actor_hidden,
+                        subset: int = 2) -> int:
+    """Dense-layer FLOPs of one REDQ critic update (the same arithmetic in both benchmarked paths):
+    the actor's forward pass on the next observations, `subset` target heads forward, and all
+    `heads` critics forward + backward (backward = 2x forward: the gradients of weights and of
+    layer inputs). Bias adds, activations and the Adam step (~10 FLOPs per parameter, < 0.1% here)
+    are left out, so achieved FLOP/s from it are a slight underestimate."""
+    critic = _mlp_flops([obs_dim + act_dim, *critic_hidden, 1])
+    actor = _mlp_flops([obs_dim, *actor_hidden, 2 * act_dim])
+    return batch * (actor + subset * critic + 3 * heads * critic)
+
+
 def bench_redq(batches: list[int], heads: int, updates: int = 10, repeats: int = 5) -> list[dict]:
     import optax
 
@@ -174,18 +192,28 @@ def bench_redq(batches: list[int], heads: int, updates: int = 10, repeats: int =
 
         jax.block_until_ready(loop_update())
         t_l = _timeit(lambda: [loop_update() for _ in range(updates)][-1], repeats) / updates
-        rows.append(dict(batch=B, heads=heads, vmapped_ups=1 / t_v, loop_ups=1 / t_l, ratio=t_l / t_v))
+        flops = critic_update_flops(heads, B, obs_dim, act_dim, agent.cfg.critic_hidden, agent.cfg.actor_hidden,
+                                    agent.cfg.subset_size)
+        rows.append(dict(batch=B, heads=heads, vmapped_ups=1 / t_v, loop_ups=1 / t_l, ratio=t_l / t_v, flops=flops,
+                         critic_hidden=list(agent.cfg.critic_hidden)))
         print(f"  batch {B}: vmapped {1 / t_v:.1f} updates/s, loop {1 / t_l:.1f} updates/s", flush=True)
     return rows
 
 
 def redq_table(rows, device: str) -> str:
-    lines = [f"device: {device}; jax {jax.__version__}; critic MLP [512, 256], obs 160, action 12, target min over M = 2",
+    hidden = rows[0]["critic_hidden"] if rows else []
+    lines = [f"device: {device}; jax {jax.__version__}; critic MLP {hidden}, obs 160, action 12, target min over M = 2",
              "", "| N heads | batch | vmapped critic updates/s | vmapped gradient samples/s | Python-loop updates/s | "
-                 "Python-loop samples/s | speed-up |", "|---:|---:|---:|---:|---:|---:|---:|"]
+                 "Python-loop samples/s | speed-up | GFLOP per update | vmapped TFLOP/s | Python-loop TFLOP/s |",
+             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         lines.append(f"| {r['heads']} | {r['batch']} | {r['vmapped_ups']:,.1f} | {r['vmapped_ups'] * r['batch']:,.0f} | "
-                     f"{r['loop_ups']:,.1f} | {r['loop_ups'] * r['batch']:,.0f} | {r['ratio']:.1f}x |")
+                     f"{r['loop_ups']:,.1f} | {r['loop_ups'] * r['batch']:,.0f} | {r['ratio']:.1f}x | {r['flops'] / 1e9:,.2f} | "
+                     f"{r['vmapped_ups'] * r['flops'] / 1e12:,.2f} | {r['loop_ups'] * r['flops'] / 1e12:,.2f} |")
+    lines += ["", "FLOPs: dense layers only (`bench.critic_update_flops`: actor forward on the next observations, "
+              "M target heads forward, N critics forward + backward at 2x forward), the same arithmetic in both paths; "
+              "where the Python loop already runs at a large fraction of the device's matmul rate, no fusion over "
+              "heads can be many times faster."]
     return "\n".join(lines)
 
 
