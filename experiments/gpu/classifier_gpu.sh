@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# One device call: the classifier stage's gpu preset (2048 envs collecting, 40k LSTM updates),
+# One device call: the classifier stage's gpu preset (4096 envs collecting, 40k LSTM updates; ~9 min
+# with the window sweep: --set train.sweep_updates=0 in SETS keeps it well inside a 10-minute call),
 # the robot driven by the committed pre-trained H100 policy (--init), then the results page.
 # Everything in one tarball under $OUT; whatever exists is packed if the stage runs out of time.
 set -u

@@ -1,13 +1,13 @@
 #!/usr/bin/env bash
 # One device call: the residual stage's gpu preset on top of the committed walking H100 policy and
-# the committed 95% H100 classifier, train.max_wall_s=WALL s (compile included), then the stage's
+# the committed 96.4% H100 classifier, train.max_wall_s=WALL s (compile included), then the stage's
 # own follow report (100 feedback + 100 push episodes per controller: leave ~3 min of LIMIT for
 # it). Everything in one tarball under $OUT; what exists is packed if the call runs out of time
 # (experiments/follow_report.py redoes the report on a copied run directory).
 set -u
 source experiments/gpu/setup.sh
 BASE=${BASE:-experiments/results/pretrain_gpu_h100_random_rsi/policy.msgpack}
-CLS=${CLS:-experiments/results/classifier_gpu_h100_features/classifier.msgpack}
+CLS=${CLS:-experiments/results/classifier_gpu_h100_2x_rollouts/classifier.msgpack}
 RUN=/tmp/residual-gpu-s0
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > /tmp/device.txt
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >> /tmp/device.txt
