@@ -223,6 +223,24 @@ def test_feedback_tolerance_tiny(tmp_path):
     assert r.returncode != 0 and "--caps" in r.stderr
 
 
+def test_reference_speed_tiny(tmp_path):
+    """The clip really is played at each rate: the reference speed scales with it, and the walking
+    policy on its own clip (rate 1) stays up for the whole tiny episode."""
+    out = tmp_path / "rs"
+    r = _script("reference_speed.py", "--tiny", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    rows = {row["rate"]: row for row in json.loads((out / "reference_speed.json").read_text())["rows"]}
+    assert set(rows) == {0.8, 1.0}
+    assert abs(rows[0.8]["reference_speed"] - 0.8 * rows[1.0]["reference_speed"]) < 1e-3
+    assert rows[1.0]["fell"] == 0.0 and rows[1.0]["episode_length"] == 20
+    md = (out / "reference_speed.md").read_text()
+    assert "Command: `python experiments/reference_speed.py --tiny" in md and len(_rows(md)) == 3
+    assert _png_ok(out / "reference_speed.png")
+    for bad in (["--rates", "0"], ["--policy", str(tmp_path / "nope.msgpack")]):
+        r = _script("reference_speed.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
+        assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
+
+
 def test_classifier_scaling_table_and_plot(tmp_path):
     """The scaling page from the committed CPU classifier runs: sorted by env steps, the seen set
     shown where a run has one, a clear error for a folder without results."""

@@ -1,0 +1,139 @@
+"""Can a pre-trained policy walk at another speed when its reference motion is played faster or slower?
+
+    python experiments/reference_speed.py [--policy PATH] [--rates 0.6 0.8 1.0 1.2] [--episodes 100]
+        [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
+
+Following the person (issue: fine-tuning) means walking slower when pulled back and faster when
+pushed: 0.4 m/s slower and 0.3 m/s faster than the clip's 0.9 m/s in the reactive feedback model.
+The cheapest way to get a different speed from an imitation policy would be to play its reference
+at another rate: the observation holds the reference frames 1, 2, 10 and 30 control steps ahead,
+so a slower clip tells the policy to go slower. This script plays the pre-training clip at each
+`--rates` value (FrameDuration / rate: the same poses, rate x the stepping frequency and forward
+speed), runs the policy on it (no perturbation, DR off, deterministic, 100 episodes) and reports
+how long it stays up and how fast it goes. If it walks at the new speeds, a follow controller
+can command speed through the reference; if it falls, the policy knows one speed only and any
+following has to come from a policy that changes its gait (the residual stage).
+
+Outputs in OUT_DIR: reference_speed.md (command, machine, device, wall time, table),
+reference_speed.png (forward speed and falls vs the reference speed), reference_speed.json.
+--tiny (CI, CPU): rates 0.8 1.0, 2 episodes x 20 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import paper_tables as pt  # noqa: E402
+
+WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
+FULL = {"rates": [0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2], "episodes": 100, "steps": 300,
+        "out_dir": pt.HERE / "results" / "reference_speed"}
+TINY = {"rates": [0.8, 1.0], "episodes": 2, "steps": 20, "out_dir": Path("runs") / "reference_speed_tiny"}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("--tiny", action="store_true", help="CPU-sized CI version")
+    p.add_argument("--policy", type=Path, default=WALKING, help="policy.msgpack (default: the walking H100 policy)")
+    p.add_argument("--rates", type=float, nargs="+", default=None, help="reference playback rates (1 = the clip)")
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--steps", type=int, default=None, help="control steps per episode")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out-dir", type=Path, default=None)
+    a = p.parse_args(argv)
+    base = TINY if a.tiny else FULL
+    for k in ("rates", "episodes", "steps", "out_dir"):
+        if getattr(a, k) is None:
+            setattr(a, k, base[k])
+    if a.episodes < 1 or a.steps < 1:
+        p.error("--episodes and --steps must be >= 1")
+    if min(a.rates) <= 0:
+        p.error("--rates must be > 0")
+    if not a.policy.is_file():
+        p.error(f"--policy: {a.policy} does not exist")
+    return a
+
+
+def plot(rows: list[dict], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mjx_guidedog.metrics import save_figure
+
+    ref = [r["reference_speed"] for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    ax1.plot(ref, [r["forward_speed"] for r in rows], "o-", label="robot (mean over the episode)")
+    ax1.plot(ref, ref, "k:", lw=1, label="the reference")
+    ax1.set(xlabel="reference forward speed (m/s)", ylabel="forward speed (m/s)", title="speed")
+    ax2.plot(ref, [r["fell"] for r in rows], "o-")
+    ax2.set(xlabel="reference forward speed (m/s)", ylabel="episodes that fell", ylim=(-0.02, 1.02),
+            title="falls")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+    ax1.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, png)
+
+
+def main(argv=None) -> int:
+    t0 = time.time()
+    a = parse_args(argv)
+    from mjx_guidedog import policy as policy_lib
+    from mjx_guidedog.evaluate import evaluate_policy
+    from mjx_guidedog.motion import default_clip_path, forward_speed, load_clip
+    from mjx_guidedog.progress import Progress
+
+    machine, device = pt.machine_description(), pt.jax_description()
+    pol = policy_lib.load(a.policy)
+    shown = a.policy.resolve().relative_to(Path.cwd()) if a.policy.resolve().is_relative_to(Path.cwd()) else a.policy
+    src_path = Path(pol.env_config.motion_file or default_clip_path())
+    src = json.loads(src_path.read_text())
+    rows = []
+    bar = Progress(len(a.rates), unit="rates", desc="reference speed")
+    with tempfile.TemporaryDirectory() as tmp:
+        for rate in a.rates:
+            clip_file = Path(tmp) / f"clip_x{rate:g}.txt"
+            clip_file.write_text(json.dumps(dict(src, FrameDuration=src["FrameDuration"] / rate)))
+            ref_speed = float(forward_speed(load_clip(clip_file)))
+            played = pol.replace(env_config=dataclasses.replace(pol.env_config, motion_file=str(clip_file)))
+            s = evaluate_policy(played, episodes=a.episodes, steps=a.steps, perturb="none", dr=False, seed=a.seed)
+            rows.append({"rate": rate, "reference_speed": ref_speed, "forward_speed": s["forward_speed"]["mean"],
+                         "fell": s["fell"]["mean"], "episode_length": s["episode_length"]["mean"],
+                         "walking_rate": s["walking_rate"], "summary": s})
+            bar.update(1, rate=rate)
+    bar.close()
+    wall = time.time() - t0
+    a.out_dir.mkdir(parents=True, exist_ok=True)
+    plot(rows, a.out_dir / "reference_speed.png")
+    lines = ["# A pre-trained policy on its reference clip played at other rates", "",
+             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             f"Policy `{shown}`; clip `{src_path.name}` played at each rate (FrameDuration / rate); "
+             f"{a.episodes} episodes x {a.steps} control steps per rate, no perturbation, DR off, deterministic "
+             f"policy, seed {a.seed} (experiments/reference_speed.py). Walking: reached the step limit at a mean "
+             "forward speed within 20% of the reference's.", "",
+             "| rate | reference speed (m/s) | robot forward speed (m/s) | fell | episode length (steps) | walking |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['rate']:g} | {r['reference_speed']:.2f} | {r['forward_speed']:.2f} | {r['fell']:.2f} | "
+                     f"{r['episode_length']:.0f} | {r['walking_rate']:.2f} |")
+    lines += ["", "![reference speed](reference_speed.png)", ""]
+    (a.out_dir / "reference_speed.md").write_text("\n".join(lines))
+    (a.out_dir / "reference_speed.json").write_text(json.dumps(
+        {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "policy": str(shown),
+         "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rows": rows}, indent=2))
+    print(f"wrote {a.out_dir / 'reference_speed.md'} ({wall:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
