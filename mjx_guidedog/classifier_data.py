@@ -197,7 +197,7 @@ def scripted_controller(env, blend: float = 0.6) -> Callable:
 
     def one(state):
         ex = state.info["env"]
-        t = ex.t_ref0 + (state.info["steps"] + 1) * env.ctrl_dt
+        t = env.clip_time(ex, state.info["steps"] + 1)
         target = default + blend * (frame_at(env.clip, t).joints - default)
         return control.target_to_action(target)
 

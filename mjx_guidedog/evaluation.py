@@ -22,8 +22,8 @@ from .env.rewards import TERMS
 def eval_env_config(cfg: EnvConfig, steps: int, perturb_mode: str | None = None,
                     gait_split: str | None = None, dr: bool | None = None) -> EnvConfig:
     """The env config for evaluation: no curriculum (episode length, feedback force cap), a fixed
-    episode length, chosen perturbation."""
-    ep = dataclasses.replace(cfg.episode, curriculum=False, max_steps=steps)
+    episode length, the clip at its own rate, chosen perturbation."""
+    ep = dataclasses.replace(cfg.episode, curriculum=False, max_steps=steps, reference_rate=(1.0, 1.0))
     pert = dataclasses.replace(cfg.perturb, feedback_cap_env_steps=0)
     if perturb_mode is not None:
         pert = dataclasses.replace(pert, mode=perturb_mode)

@@ -19,8 +19,7 @@ from mjx_guidedog.motion import frame_at
 
 def _replay_action(env, state):
     """Open-loop replay: the reference joint angles of the next control step as targets."""
-    ex = state.info["env"]
-    t = ex.t_ref0 + (state.info["steps"] + 1) * env.ctrl_dt
+    t = env.clip_time(state.info["env"], state.info["steps"] + 1)
     return control.target_to_action(frame_at(env.clip, t).joints)
 
 
@@ -321,6 +320,48 @@ def test_reference_state_initialisation():
         assert float(terms[k]) > 0.999, k
     feet_z = qpos[2] + Q.rotate(qpos[3:7], robot.foot_positions(env.spec, qpos[env.qadr]))[:, 2]
     assert float(jnp.min(feet_z)) == pytest.approx(robot.FOOT_RADIUS, abs=0.003)
+
+
+def test_reference_rate_equals_the_clip_played_at_that_rate(tmp_path):
+    """episode.reference_rate = (r, r) is the clip with its frames r times as fast (FrameDuration / r):
+    the same observations (future frames, histories) and rewards (with the reference velocities x r)
+    step by step, from the reference state at matching start phases; a range draws a rate per episode."""
+    import dataclasses
+    import json
+
+    from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog.motion import default_clip_path
+    from mjx_guidedog import config as config_lib
+
+    r, t0 = 0.7, 0.2
+    src = json.loads(open(default_clip_path()).read())
+    played = tmp_path / "clip.txt"
+    played.write_text(json.dumps(dict(src, FrameDuration=src["FrameDuration"] / r)))
+    ep = EpisodeConfig(reference_init_prob=1.0)
+    env_a = GuideDogEnv(EnvConfig(episode=dataclasses.replace(ep, reference_rate=(r, r))))
+    env_b = GuideDogEnv(EnvConfig(episode=ep, motion_file=str(played)))
+    sa = jax.jit(lambda k: env_a.reset(k, start_phase=t0))(jax.random.PRNGKey(0))
+    sb = jax.jit(lambda k: env_b.reset(k, start_phase=t0 / r))(jax.random.PRNGKey(0))
+    step_a, step_b = jax.jit(env_a.step), jax.jit(env_b.step)
+    act = jax.jit(lambda s: _replay_action(env_a, s))
+    compared = 0
+    while compared < 20:  # until the open-loop replay falls (then the auto-reset phases differ)
+        np.testing.assert_allclose(sa.obs, sb.obs, atol=2e-4)
+        a = act(sa)
+        sa, sb = step_a(sa, a), step_b(sb, a)
+        assert float(sa.done) == float(sb.done)
+        np.testing.assert_allclose(sa.reward, sb.reward, atol=2e-4)
+        compared += 1
+        if float(sa.done):
+            break
+    assert compared >= 5
+    # a range: one rate per episode, inside it
+    env_c = GuideDogEnv(EnvConfig(episode=EpisodeConfig(reference_rate=(0.6, 1.2))))
+    rates = np.asarray(jax.vmap(env_c.reset)(jax.random.split(jax.random.PRNGKey(1), 16)).info["env"].ref_rate)
+    assert rates.min() >= 0.6 and rates.max() <= 1.2 and len(np.unique(rates)) == 16
+    with pytest.raises(GuidedogInputError, match="reference_rate"):
+        config_lib.override(EnvConfig(), ["episode.reference_rate=[0,1]"])
 
 
 def test_reactive_feedback_force_vanishes_when_the_robot_follows():

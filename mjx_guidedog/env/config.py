@@ -97,6 +97,12 @@ class EpisodeConfig:
     # reference pose and velocities at its start phase instead of the settled default pose. FT's
     # pre-training uses 0 (always the default pose); raising it speeds up imitation learning.
     reference_init_prob: float = 0.0
+    # Playback rate of the reference clip, U(lo, hi) per episode (1 = the clip as recorded; 0.5 =
+    # half the stepping frequency and forward speed). The observation's future frames, the
+    # imitation reward's reference and its velocities all follow the rate. A policy pre-trained at
+    # 1 only falls at 0.9 and 1.1 (experiments/results/reference_speed/); training over a range is
+    # how a base policy could learn more than one walking speed. Evaluation uses the clip's own (1).
+    reference_rate: tuple[float, float] = (1.0, 1.0)
     max_root_pos_error: float = 1.0  # m
     max_root_rot_error: float = 1.5707963  # rad (pi/2)
     joint_limit_margin: float = 0.02  # rad beyond the limit ends the episode
@@ -113,6 +119,8 @@ class EpisodeConfig:
             return "episode.start_phase_max_s must be >= 0"
         if not 0.0 <= self.reference_init_prob <= 1.0:
             return "episode.reference_init_prob must be in [0, 1]"
+        if not 0.0 < self.reference_rate[0] <= self.reference_rate[1]:
+            return "episode.reference_rate must be [low, high] with 0 < low <= high"
         return None
 
 

@@ -68,6 +68,7 @@ class EnvExtras:
     step_count: jax.Array  # () int32, steps since creation (not reset): drives the curriculum
     episode_limit: jax.Array  # () int32 time limit of this episode (control steps)
     t_ref0: jax.Array  # () s, the clip time at the episode start (random start phase)
+    ref_rate: jax.Array  # () playback rate of the clip this episode (episode.reference_rate)
     anchor: Anchor
     filt: control.FilterState
     prev_target: jax.Array  # (12,) filtered target at the previous control step (rad)
@@ -183,7 +184,8 @@ class GuideDogEnv(Env):
 
     # ------------------------------------------------------------------------------- reference
     def reference(self, ex: EnvExtras, t_clip) -> motion.RefFrame:
-        """The reference at clip time(s) t_clip in world coordinates (anchored)."""
+        """The reference at clip time(s) t_clip in world coordinates (anchored); velocities at the
+        episode's playback rate."""
         f = motion.frame_at(self.clip, t_clip)
         a = ex.anchor
         xy = a.robot_xy + _rz2(a.dyaw, f.root_pos[..., :2] - a.clip_xy)
@@ -192,10 +194,15 @@ class GuideDogEnv(Env):
             root_pos=jnp.concatenate([xy, f.root_pos[..., 2:]], -1),
             root_quat=Q.mul(turn, f.root_quat),
             joints=f.joints,
-            root_lin_vel=Q.rotate(turn, f.root_lin_vel),
-            root_ang_vel=Q.rotate(turn, f.root_ang_vel),
-            joint_vel=f.joint_vel,
+            root_lin_vel=Q.rotate(turn, f.root_lin_vel) * ex.ref_rate,
+            root_ang_vel=Q.rotate(turn, f.root_ang_vel) * ex.ref_rate,
+            joint_vel=f.joint_vel * ex.ref_rate,
         )
+
+    def clip_time(self, ex: EnvExtras, steps) -> jax.Array:
+        """Clip time (s) after `steps` control steps of this episode (at rate 1 exactly
+        t_ref0 + steps x ctrl_dt)."""
+        return ex.t_ref0 + steps * self.ctrl_dt * ex.ref_rate
 
     def _anchor(self, qpos, t_clip) -> Anchor:
         f = motion.frame_at(self.clip, t_clip)
@@ -219,7 +226,7 @@ class GuideDogEnv(Env):
     def _obs(self, ex: EnvExtras, qpos, t_clip) -> jax.Array:
         sh, ah = ex.sensor_hist, ex.action_hist
         hist = [sh[:, :12].reshape(-1), sh[:, 12:].reshape(-1), ah.reshape(-1)]
-        ts = t_clip + jnp.asarray(FUTURE_STEPS, jnp.float32) * self.ctrl_dt
+        ts = t_clip + jnp.asarray(FUTURE_STEPS, jnp.float32) * self.ctrl_dt * ex.ref_rate
         fut = self.reference(ex, ts)
         now = self.reference(ex, t_clip)
         yaw = Q.yaw(qpos[3:7])
@@ -267,12 +274,16 @@ class GuideDogEnv(Env):
         t0 = jax.random.uniform(k_phase, (), minval=0.0, maxval=self.cfg.episode.start_phase_max_s)
         if start_phase is not None:
             t0 = jnp.asarray(start_phase, jnp.float32)
+        lo, hi = self.cfg.episode.reference_rate
+        rate = jnp.asarray(lo, jnp.float32)
+        if hi > lo:  # static: no extra draw (and the same PRNG stream as before) at a fixed rate
+            rate = jax.random.uniform(jax.random.fold_in(k_phase, 2), (), minval=lo, maxval=hi)
         p_ref = self.cfg.episode.reference_init_prob
         if p_ref > 0:  # static: no cost when off
             f = motion.frame_at(self.clip, t0)
             q_ref = qpos.at[0:2].set(0.0).at[2].set(f.root_pos[2]).at[3:7].set(f.root_quat).at[self.qadr].set(f.joints)
-            v_ref = jnp.zeros_like(qvel).at[0:3].set(f.root_lin_vel).at[3:6].set(
-                Q.rotate_inv(f.root_quat, f.root_ang_vel)).at[self.dadr].set(f.joint_vel)
+            v_ref = jnp.zeros_like(qvel).at[0:3].set(f.root_lin_vel * rate).at[3:6].set(
+                Q.rotate_inv(f.root_quat, f.root_ang_vel) * rate).at[self.dadr].set(f.joint_vel * rate)
             use = jax.random.uniform(jax.random.fold_in(k_phase, 1)) < p_ref
             qpos, qvel = jnp.where(use, q_ref, qpos), jnp.where(use, v_ref, qvel)
             data = data.replace(qpos=qpos, qvel=qvel)
@@ -285,6 +296,7 @@ class GuideDogEnv(Env):
             step_count=step_count,
             episode_limit=self._episode_limit(step_count),
             t_ref0=t0,
+            ref_rate=rate,
             anchor=self._anchor(qpos, t0),
             filt=control.filter_init(q),
             prev_target=q,
@@ -361,7 +373,7 @@ class GuideDogEnv(Env):
 
         # 4. reference, re-anchored at each cycle wrap
         steps = state.info["steps"] + 1
-        t_clip = ex.t_ref0 + steps * self.ctrl_dt
+        t_clip = self.clip_time(ex, steps)
         cycle = jnp.floor(t_clip / self.clip_duration).astype(jnp.int32)
         new_anchor = self._anchor(qpos, t_clip)
         anchor = jax.tree_util.tree_map(lambda n, o: jnp.where(cycle > ex.anchor.cycle, n, o),
