@@ -48,7 +48,15 @@ def restore(mgr: ocp.CheckpointManager, step: int | None = None, target: Any = N
         raise GuidedogInputError(mgr.directory, "no complete checkpoint in this directory")
     restore_state = (ocp.args.StandardRestore(jax.tree_util.tree_map(np.asarray, target))
                      if target is not None else ocp.args.StandardRestore())
-    out = mgr.restore(step, args=ocp.args.Composite(state=restore_state, meta=ocp.args.JsonRestore()))
+    try:
+        out = mgr.restore(step, args=ocp.args.Composite(state=restore_state, meta=ocp.args.JsonRestore()))
+    except ValueError as e:
+        if "tree structures do not match" not in str(e):
+            raise
+        # e.g. a run written before a field was added to the training state (the env's extras)
+        raise GuidedogInputError(Path(mgr.directory) / str(step), "this checkpoint holds a different training "
+                                 "state than this version of mjx_guidedog builds (written by another version?): "
+                                 "resume it with that version, or start a new --workdir") from None
     return out["state"], out["meta"]
 
 

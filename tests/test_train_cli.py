@@ -120,3 +120,23 @@ def test_bad_motion_file_fails_before_the_run_dir_exists(tmp_path):
     r = _run(["--workdir", str(wd), "--set", f"env.motion_file={bad}"], timeout=180)
     assert r.returncode == 2 and "bad_clip.txt" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not wd.exists()
+
+
+def test_restoring_a_checkpoint_of_another_state_structure_is_a_clear_error(tmp_path):
+    """A run written by a version whose training state had other fields (e.g. before
+    EnvExtras.ref_rate) is refused with the path and what to do, not orbax's tree dump."""
+    import numpy as np
+
+    from mjx_guidedog import checkpoint
+    from mjx_guidedog.errors import GuidedogInputError
+
+    mgr = checkpoint.manager(tmp_path)
+    checkpoint.save(mgr, 3, {"a": np.zeros(3), "b": np.ones(2)}, {"step": 3})
+    mgr.wait_until_finished()
+    state, meta = checkpoint.restore(checkpoint.manager(tmp_path),
+                                     target={"a": np.zeros(3), "b": np.zeros(2)})
+    assert meta == {"step": 3} and np.array_equal(state["b"], np.ones(2))
+    with pytest.raises(GuidedogInputError, match="different training state") as e:
+        checkpoint.restore(checkpoint.manager(tmp_path),
+                           target={"a": np.zeros(3), "b": np.zeros(2), "c": np.zeros(1)})
+    assert str(tmp_path.resolve() / "checkpoints" / "3") in str(e.value)
