@@ -258,7 +258,7 @@ def main(argv=None) -> int:
         ended = f"reached the time limit ({a.steps} steps)"
     else:
         ended = f"fell at step {L + 1} ({(L + 1) * dt:.2f} s)"
-    policy_name = os.path.relpath(a.policy.resolve(), pt.REPO) if a.policy.resolve().is_relative_to(pt.REPO) else str(a.policy)
+    policy_name = pt.repo_path(a.policy)
     title = (f"{a.policy.parent.name}/{a.policy.name}: perturbation {a.perturb} ({a.gait_split} people), "
              f"candidate {c} of {a.candidates} (longest), {ended}\nred arrow = handle force, "
              f"{a.arrow_m_per_n * 100:g} cm per N")

@@ -140,6 +140,13 @@ def command_line() -> str:
     return "python " + " ".join(shlex.quote(a) for a in [os.path.relpath(sys.argv[0], REPO)] + sys.argv[1:])
 
 
+def repo_path(path: Path) -> str:
+    """`path` relative to the checkout when inside it (how result pages name their inputs,
+    whatever the working directory), else as given."""
+    full = Path(path).resolve()
+    return os.path.relpath(full, REPO) if full.is_relative_to(REPO) else str(path)
+
+
 def write_atomic(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")

@@ -95,7 +95,7 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
-    shown = a.policy.resolve().relative_to(Path.cwd()) if a.policy.resolve().is_relative_to(Path.cwd()) else a.policy
+    shown = pt.repo_path(a.policy)
     src_path = Path(pol.env_config.motion_file or default_clip_path())
     src = json.loads(src_path.read_text())
     rows = []
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     lines += ["", "![reference speed](reference_speed.png)", ""]
     (a.out_dir / "reference_speed.md").write_text("\n".join(lines))
     (a.out_dir / "reference_speed.json").write_text(json.dumps(
-        {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "policy": str(shown),
+        {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "policy": shown,
          "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rows": rows}, indent=2))
     print(f"wrote {a.out_dir / 'reference_speed.md'} ({wall:.0f} s)")
     return 0

@@ -413,9 +413,9 @@ def run(cfg: Config, run_dir: Path, progress: bool = True) -> int:
     plot_window_sweep(sw, run_dir / "accuracy_vs_window.png", ctrl_dt, cycle_steps)
     res.update(sweep={str(k): v for k, v in sw.items()}, preset=cfg.preset, config=to_dict(cfg),
                parameters=clf.num_parameters(ts.params), train_info=info,
-               datasets={s: {"path": str(p), "header": {k: v for k, v in d["header"].items()
-                                                         if k not in ("data_config", "env_config")}}
-                         for s, d in sets.items() for p in (paths[s],)},
+               datasets={s: {"path": str(paths[s]), "header": {k: v for k, v in d["header"].items()
+                                                                if k not in ("data_config", "env_config")}}
+                         for s, d in sets.items()},
                timing_s={"data": round(t_data, 1), "main_model": round(info["train_s"], 1),
                          "sweep": round(time.time() - t_sweep0, 1), "total": round(time.time() - t_start, 1)},
                machine={"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
