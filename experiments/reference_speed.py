@@ -1,7 +1,7 @@
 """Can a pre-trained policy walk at another speed when its reference motion is played faster or slower?
 
-    python experiments/reference_speed.py [--policy PATH] [--rates 0.6 0.8 1.0 1.2] [--episodes 100]
-        [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
+    python experiments/reference_speed.py [--policy PATH] [--rates 0.6 0.8 1.0 1.2]
+        [--yaw-rates -0.4 0 0.4] [--episodes 100] [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
 
 Following the person (issue: fine-tuning) means walking slower when pulled back and faster when
 pushed: 0.4 m/s slower and 0.3 m/s faster than the clip's 0.9 m/s in the reactive feedback model.
@@ -12,11 +12,15 @@ so a slower clip tells the policy to go slower. This script plays the pre-traini
 speed), runs the policy on it (no perturbation, DR off, deterministic, 100 episodes) and reports
 how long it stays up and how fast it goes. If it walks at the new speeds, a follow controller
 can command speed through the reference; if it falls, the policy knows one speed only and any
-following has to come from a policy that changes its gait (the residual stage).
+following has to come from a policy that changes its gait (the residual stage). Likewise for
+turning (the person's twist): `--yaw-rates` turns the reference at each rate (rad/s,
+episode.reference_yaw_rate, clip at rate 1) and measures the robot's own yaw rate; a policy
+pre-trained on a straight reference is not expected to follow, one pre-trained with a range of
+yaw rates should.
 
 Outputs in OUT_DIR: reference_speed.md (command, machine, device, wall time, table),
-reference_speed.png (forward speed and falls vs the reference speed), reference_speed.json.
---tiny (CI, CPU): rates 0.8 1.0, 2 episodes x 20 steps.
+reference_speed.png (forward speed and falls vs the reference speed; yaw rate and falls vs the
+reference's), reference_speed.json. --tiny (CI, CPU): rates 0.8 1.0, yaw rate 0.4, 2 episodes x 20 steps.
 """
 
 from __future__ import annotations
@@ -33,9 +37,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_tables as pt  # noqa: E402
 
 WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
-FULL = {"rates": [0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2], "episodes": 100, "steps": 300,
+FULL = {"rates": [0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2], "yaw_rates": [], "episodes": 100, "steps": 300,
         "out_dir": pt.HERE / "results" / "reference_speed"}
-TINY = {"rates": [0.8, 1.0], "episodes": 2, "steps": 20, "out_dir": Path("runs") / "reference_speed_tiny"}
+TINY = {"rates": [0.8, 1.0], "yaw_rates": [0.4], "episodes": 2, "steps": 20,
+        "out_dir": Path("runs") / "reference_speed_tiny"}
 
 
 def parse_args(argv=None):
@@ -44,25 +49,27 @@ def parse_args(argv=None):
     p.add_argument("--tiny", action="store_true", help="CPU-sized CI version")
     p.add_argument("--policy", type=Path, default=WALKING, help="policy.msgpack (default: the walking H100 policy)")
     p.add_argument("--rates", type=float, nargs="+", default=None, help="reference playback rates (1 = the clip)")
+    p.add_argument("--yaw-rates", type=float, nargs="*", default=None,
+                   help="reference yaw rates (rad/s, > 0 = left) to sweep at clip rate 1; none by default")
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
     base = TINY if a.tiny else FULL
-    for k in ("rates", "episodes", "steps", "out_dir"):
+    for k in ("rates", "yaw_rates", "episodes", "steps", "out_dir"):
         if getattr(a, k) is None:
             setattr(a, k, base[k])
     if a.episodes < 1 or a.steps < 1:
         p.error("--episodes and --steps must be >= 1")
-    if min(a.rates) <= 0:
-        p.error("--rates must be > 0")
+    if not a.rates or min(a.rates) <= 0:
+        p.error("--rates must be one or more values > 0")
     if not a.policy.is_file():
         p.error(f"--policy: {a.policy} does not exist")
     return a
 
 
-def plot(rows: list[dict], png: Path) -> None:
+def plot(rows: list[dict], yaw_rows: list[dict], png: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -70,17 +77,20 @@ def plot(rows: list[dict], png: Path) -> None:
 
     from mjx_guidedog.metrics import save_figure
 
-    ref = [r["reference_speed"] for r in rows]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    ax1.plot(ref, [r["forward_speed"] for r in rows], "o-", label="robot (mean over the episode)")
-    ax1.plot(ref, ref, "k:", lw=1, label="the reference")
-    ax1.set(xlabel="reference forward speed (m/s)", ylabel="forward speed (m/s)", title="speed")
-    ax2.plot(ref, [r["fell"] for r in rows], "o-")
-    ax2.set(xlabel="reference forward speed (m/s)", ylabel="episodes that fell", ylim=(-0.02, 1.02),
-            title="falls")
-    for ax in (ax1, ax2):
-        ax.grid(alpha=0.3)
-    ax1.legend(fontsize=8)
+    panels = [("reference_speed", "forward_speed", rows, "forward speed (m/s)", "speed")]
+    if yaw_rows:
+        panels.append(("yaw_rate_ref", "yaw_rate", yaw_rows, "yaw rate (rad/s)", "turning"))
+    fig, axes = plt.subplots(len(panels), 2, figsize=(10, 4 * len(panels)), squeeze=False)
+    for (ref_key, key, rs, label, title), (ax1, ax2) in zip(panels, axes):
+        ref = [r[ref_key] for r in rs]
+        ax1.plot(ref, [r[key] for r in rs], "o-", label="robot (mean over the episode)")
+        ax1.plot(ref, ref, "k:", lw=1, label="the reference")
+        ax1.set(xlabel=f"reference {label}", ylabel=label, title=title)
+        ax2.plot(ref, [r["fell"] for r in rs], "o-")
+        ax2.set(xlabel=f"reference {label}", ylabel="episodes that fell", ylim=(-0.02, 1.02), title="falls")
+        for ax in (ax1, ax2):
+            ax.grid(alpha=0.3)
+        ax1.legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, png)
 
@@ -99,7 +109,7 @@ def main(argv=None) -> int:
     src_path = Path(pol.env_config.motion_file or default_clip_path())
     src = json.loads(src_path.read_text())
     rows = []
-    bar = Progress(len(a.rates), unit="rates", desc="reference speed")
+    bar = Progress(len(a.rates) + len(a.yaw_rates), unit="settings", desc="reference speed / turn")
     with tempfile.TemporaryDirectory() as tmp:
         for rate in a.rates:
             clip_file = Path(tmp) / f"clip_x{rate:g}.txt"
@@ -111,10 +121,17 @@ def main(argv=None) -> int:
                          "fell": s["fell"]["mean"], "episode_length": s["episode_length"]["mean"],
                          "walking_rate": s["walking_rate"], "summary": s})
             bar.update(1, rate=rate)
+    yaw_rows = []
+    for w in a.yaw_rates:
+        s = evaluate_policy(pol, episodes=a.episodes, steps=a.steps, perturb="none", dr=False, seed=a.seed,
+                            reference_yaw_rate=w)
+        yaw_rows.append({"yaw_rate_ref": w, "yaw_rate": s["yaw_rate"]["mean"], "yaw_rate_std": s["yaw_rate"]["std"],
+                         "fell": s["fell"]["mean"], "episode_length": s["episode_length"]["mean"], "summary": s})
+        bar.update(1, yaw_rate=w)
     bar.close()
     wall = time.time() - t0
     a.out_dir.mkdir(parents=True, exist_ok=True)
-    plot(rows, a.out_dir / "reference_speed.png")
+    plot(rows, yaw_rows, a.out_dir / "reference_speed.png")
     lines = ["# A pre-trained policy on its reference clip played at other rates", "",
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{shown}`; clip `{src_path.name}` played at each rate (FrameDuration / rate); "
@@ -126,11 +143,20 @@ def main(argv=None) -> int:
     for r in rows:
         lines.append(f"| {r['rate']:g} | {r['reference_speed']:.2f} | {r['forward_speed']:.2f} | {r['fell']:.2f} | "
                      f"{r['episode_length']:.0f} | {r['walking_rate']:.2f} |")
+    if yaw_rows:
+        lines += ["", f"Turning: the clip at rate 1 with its heading turned at each yaw rate (episode.reference_yaw_rate, "
+                  "re-anchored to the robot at each cycle); the robot's yaw rate is its mean over the steps it was up.", "",
+                  "| reference yaw rate (rad/s) | robot yaw rate (rad/s, mean +- std over episodes) | fell | episode length (steps) |",
+                  "|---|---|---|---|"]
+        for r in yaw_rows:
+            lines.append(f"| {r['yaw_rate_ref']:+.2f} | {r['yaw_rate']:+.3f} +- {r['yaw_rate_std']:.3f} | {r['fell']:.2f} | "
+                         f"{r['episode_length']:.0f} |")
     lines += ["", "![reference speed](reference_speed.png)", ""]
     (a.out_dir / "reference_speed.md").write_text("\n".join(lines))
     (a.out_dir / "reference_speed.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "policy": shown,
-         "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rows": rows}, indent=2))
+         "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rows": rows,
+         "yaw_rows": yaw_rows}, indent=2))
     print(f"wrote {a.out_dir / 'reference_speed.md'} ({wall:.0f} s)")
     return 0
 

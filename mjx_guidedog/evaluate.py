@@ -33,8 +33,9 @@ PERTURBS = ("none", "gait", "random", "both")
 
 def evaluate_policy(policy, episodes: int = 100, steps: int = 600, perturb: str = "gait",
                     gait_split: str = "heldout", gait_gain_scale: float = 1.0, push_scale: float = 1.0,
-                    dr: bool = False, seed: int = 0) -> dict:
-    """Summary dict (see evaluation.summarize) of `episodes` episodes of `policy` (policy.Policy)."""
+                    dr: bool = False, seed: int = 0, reference_yaw_rate: float = 0.0) -> dict:
+    """Summary dict (see evaluation.summarize) of `episodes` episodes of `policy` (policy.Policy).
+    reference_yaw_rate (rad/s): the reference turns at this rate (a turning policy's command)."""
     from .env import GuideDogEnv
     from .motion import forward_speed
 
@@ -42,7 +43,8 @@ def evaluate_policy(policy, episodes: int = 100, steps: int = 600, perturb: str 
     lo, hi = cfg.perturb.push_force_n
     cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(
         cfg.perturb, gait_gain_scale=cfg.perturb.gait_gain_scale * gait_gain_scale,
-        push_force_n=(lo * push_scale, hi * push_scale)))
+        push_force_n=(lo * push_scale, hi * push_scale)),
+        episode=dataclasses.replace(cfg.episode, reference_yaw_rate=(reference_yaw_rate, reference_yaw_rate)))
     env = GuideDogEnv(cfg, num_envs=episodes)
     run = make_evaluator(env, episodes, steps, lambda pol, obs, key: pol.act(obs))
     t0 = time.time()
@@ -52,6 +54,7 @@ def evaluate_policy(policy, episodes: int = 100, steps: int = 600, perturb: str 
     out["wall_time_s"] = time.time() - t0
     out["settings"] = {"episodes": episodes, "steps": steps, "perturb": perturb, "gait_split": gait_split,
                        "gait_gain_scale": gait_gain_scale, "push_scale": push_scale, "dr": dr, "seed": seed,
+                       "reference_yaw_rate": reference_yaw_rate,
                        "device": jax.devices()[0].device_kind}
     return out
 

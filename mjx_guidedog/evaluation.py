@@ -22,8 +22,9 @@ from .env.rewards import TERMS
 def eval_env_config(cfg: EnvConfig, steps: int, perturb_mode: str | None = None,
                     gait_split: str | None = None, dr: bool | None = None) -> EnvConfig:
     """The env config for evaluation: no curriculum (episode length, feedback force cap), a fixed
-    episode length, the clip at its own rate, chosen perturbation."""
-    ep = dataclasses.replace(cfg.episode, curriculum=False, max_steps=steps, reference_rate=(1.0, 1.0))
+    episode length, the clip at its own rate and heading, chosen perturbation."""
+    ep = dataclasses.replace(cfg.episode, curriculum=False, max_steps=steps, reference_rate=(1.0, 1.0),
+                             reference_yaw_rate=(0.0, 0.0))
     pert = dataclasses.replace(cfg.perturb, feedback_cap_env_steps=0)
     if perturb_mode is not None:
         pert = dataclasses.replace(pert, mode=perturb_mode)
@@ -45,7 +46,7 @@ def make_evaluator(env: GuideDogEnv, num_episodes: int, steps: int,
         state = jax.vmap(env.reset)(jax.random.split(k_reset, num_episodes))
         zeros = jnp.zeros(num_episodes)
         acc0 = dict(alive=jnp.ones(num_episodes, bool), ret=zeros, length=zeros, success=zeros,
-                    speed=zeros, **{f"r_{k}": zeros for k in TERMS})
+                    speed=zeros, yaw=zeros, **{f"r_{k}": zeros for k in TERMS})
 
         def body(carry, k):
             state, acc = carry
@@ -57,6 +58,7 @@ def make_evaluator(env: GuideDogEnv, num_episodes: int, steps: int,
                 ret=acc["ret"] + f * nxt.reward,
                 length=acc["length"] + f,
                 speed=acc["speed"] + f * nxt.metrics["forward_speed"],
+                yaw=acc["yaw"] + f * nxt.metrics["yaw_rate"],
                 success=jnp.where(alive & (nxt.done > 0), nxt.info["truncation"], acc["success"]),
                 alive=alive & (nxt.done == 0),
                 **{f"r_{k}": acc[f"r_{k}"] + f * nxt.metrics[f"reward/{k}"] for k in TERMS},
@@ -66,7 +68,7 @@ def make_evaluator(env: GuideDogEnv, num_episodes: int, steps: int,
         (_, acc), _ = jax.lax.scan(body, (state, acc0), jax.random.split(k_act, steps))
         n = jnp.maximum(acc["length"], 1.0)
         out = dict(episode_return=acc["ret"], episode_length=acc["length"], success=acc["success"],
-                   fell=1.0 - acc["success"], forward_speed=acc["speed"] / n)
+                   fell=1.0 - acc["success"], forward_speed=acc["speed"] / n, yaw_rate=acc["yaw"] / n)
         out.update({f"reward/{k}": acc[f"r_{k}"] / n for k in TERMS})
         return out
 

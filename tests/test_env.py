@@ -364,6 +364,58 @@ def test_reference_rate_equals_the_clip_played_at_that_rate(tmp_path):
         config_lib.override(EnvConfig(), ["episode.reference_rate=[0,1]"])
 
 
+def test_reference_yaw_rate_turns_the_reference_consistently():
+    """episode.reference_yaw_rate = (w, w): within a cycle the reference heading turns w rad/s
+    faster than the clip's, its positions move along its (turned) velocities, the reference
+    angular velocity includes w, reference-state init starts turning; w = 0 leaves the reference
+    exactly as it was; a range draws one rate per episode."""
+    import dataclasses
+
+    from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog import config as config_lib
+
+    w, rate, t0 = 0.5, 0.8, 0.05
+    ep = EpisodeConfig(reference_init_prob=1.0, reference_rate=(rate, rate))
+    env_0 = GuideDogEnv(EnvConfig(episode=ep))
+    env_w = GuideDogEnv(EnvConfig(episode=dataclasses.replace(ep, reference_yaw_rate=(w, w))))
+    s0 = env_0.reset(jax.random.PRNGKey(0), start_phase=t0)
+    sw = env_w.reset(jax.random.PRNGKey(0), start_phase=t0)
+    ex0, exw = s0.info["env"], sw.info["env"]
+    # the observation: the same histories, future frames that show the turn (heading-relative)
+    hist = 3 * (12 + 4 + 12)
+    np.testing.assert_array_equal(s0.obs[:hist], sw.obs[:hist])
+    assert float(jnp.max(jnp.abs(s0.obs[hist:] - sw.obs[hist:]))) > 1e-3
+    # reset velocities: the clip's yaw rate x rate + w, in the base frame of the reset pose
+    omega_z = Q.rotate(sw.pipeline_state.qpos[3:7], sw.pipeline_state.qvel[3:6])[2]
+    omega_z0 = Q.rotate(s0.pipeline_state.qpos[3:7], s0.pipeline_state.qvel[3:6])[2]
+    assert float(omega_z - omega_z0) == pytest.approx(w, abs=1e-5)
+    dt = 1e-3
+    ts = t0 + jnp.arange(0.0, 0.5, dt)  # inside the first cycle (0.63 s of clip time)
+    r0, rw = env_0.reference(ex0, ts), env_w.reference(exw, ts)
+    # heading: w x the real time since the anchor (clip time / rate) on top of the clip's own
+    dyaw = np.unwrap(np.asarray(Q.yaw(rw.root_quat) - Q.yaw(r0.root_quat)))
+    np.testing.assert_allclose(dyaw, w * (np.asarray(ts) - t0) / rate, atol=1e-5)
+    # the turned path: its finite-difference velocity (per real second) matches the reference
+    # velocity (the clip's turned with the heading) as closely as the clip's own path matches its
+    # velocities, to within w x the sway amplitude (~0.013 m/s)
+    def mismatch(ref, path):
+        fd = np.diff(np.asarray(path.root_pos)[:, :2], axis=0) / (dt / rate)
+        v = np.asarray(ref.root_lin_vel)[:, :2]
+        return np.max(np.linalg.norm(fd - 0.5 * (v[1:] + v[:-1]), axis=-1))
+
+    assert mismatch(rw, rw) < mismatch(r0, r0) + 0.015  # m/s, of ~0.75 m/s
+    assert mismatch(rw, r0) > 0.1  # the unturned path does not follow the turned velocities
+    assert float(rw.root_ang_vel[0, 2] - r0.root_ang_vel[0, 2]) == pytest.approx(w, abs=1e-6)
+    np.testing.assert_array_equal(rw.joints, r0.joints)
+    # a range: one rate per episode; and the flag's error
+    env_r = GuideDogEnv(EnvConfig(episode=EpisodeConfig(reference_yaw_rate=(-0.4, 0.4))))
+    rates = np.asarray(jax.vmap(env_r.reset)(jax.random.split(jax.random.PRNGKey(1), 16)).info["env"].ref_yaw_rate)
+    assert rates.min() >= -0.4 and rates.max() <= 0.4 and len(np.unique(rates)) == 16
+    with pytest.raises(GuidedogInputError, match="reference_yaw_rate"):
+        config_lib.override(EnvConfig(), ["episode.reference_yaw_rate=[0.5,-0.5]"])
+
+
 def test_reactive_feedback_force_vanishes_when_the_robot_follows():
     from mjx_guidedog.env.config import PerturbConfig
 

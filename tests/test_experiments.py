@@ -233,8 +233,12 @@ def test_reference_speed_tiny(tmp_path):
     assert set(rows) == {0.8, 1.0}
     assert abs(rows[0.8]["reference_speed"] - 0.8 * rows[1.0]["reference_speed"]) < 1e-3
     assert rows[1.0]["fell"] == 0.0 and rows[1.0]["episode_length"] == 20
+    # the turning sweep: one row per yaw rate, the robot's yaw rate measured (rad/s)
+    (yaw,) = json.loads((out / "reference_speed.json").read_text())["yaw_rows"]
+    assert yaw["yaw_rate_ref"] == 0.4 and abs(yaw["yaw_rate"]) < 5.0 and yaw["summary"]["settings"]["reference_yaw_rate"] == 0.4
     md = (out / "reference_speed.md").read_text()
-    assert "Command: `python experiments/reference_speed.py --tiny" in md and len(_rows(md)) == 3
+    assert "Command: `python experiments/reference_speed.py --tiny" in md and len(_rows(md)) == 5
+    assert "| +0.40 |" in md
     assert _png_ok(out / "reference_speed.png")
     for bad in (["--rates", "0"], ["--policy", str(tmp_path / "nope.msgpack")]):
         r = _script("reference_speed.py", "--tiny", "--out-dir", tmp_path / "x", *bad)

@@ -3,6 +3,8 @@
 # (train.max_wall_s, compile included), then the evaluate CLI on its policy under no perturbation and
 # under the held-out people's gait force (100 episodes x 600 steps, DR off); results in $OUT.
 # Example with several reference speeds: SET='--set env.episode.reference_rate=[0.6,1.2]' REFSPEED=1
+# (YAWS="-0.4 -0.2 0 0.2 0.4" with REFSPEED=1 also sweeps turning references, for runs with
+# env.episode.reference_yaw_rate)
 set -u
 source experiments/gpu/setup.sh
 VARIANT=${VARIANT:-both}
@@ -21,6 +23,6 @@ python3 -m mjx_guidedog.evaluate $RUN --perturb none --out $OUT/eval_none > $OUT
 python3 -m mjx_guidedog.evaluate $RUN --perturb gait --gait-split heldout --out $OUT/eval_gait_heldout > $OUT/eval_gait.log 2>&1
 # REFSPEED=1: also the policy on its clip played at 0.5-1.2x (for runs with env.episode.reference_rate)
 if [ -n "${REFSPEED:-}" ]; then
-  python3 experiments/reference_speed.py --policy $RUN/policy.msgpack --out-dir $OUT/reference_speed > $OUT/reference_speed.log 2>&1
+  python3 experiments/reference_speed.py --policy $RUN/policy.msgpack --out-dir $OUT/reference_speed ${YAWS:+--yaw-rates $YAWS} > $OUT/reference_speed.log 2>&1
 fi
 tail -3 $OUT/train.log; cat $OUT/eval_gait_heldout/eval.md 2>/dev/null | head -20

@@ -103,6 +103,12 @@ class EpisodeConfig:
     # 1 only falls at 0.9 and 1.1 (experiments/results/reference_speed/); training over a range is
     # how a base policy could learn more than one walking speed. Evaluation uses the clip's own (1).
     reference_rate: tuple[float, float] = (1.0, 1.0)
+    # Turning reference: the clip's heading turns at U(lo, hi) rad/s per episode (> 0 = left), its
+    # path bent into the matching arc. The reference is re-anchored to the robot at each cycle wrap
+    # (0.63 s at rate 1), so the policy learns to turn at the commanded rate, not to hold an absolute
+    # heading. A base that can turn and change speed on command (with reference_rate) is what a
+    # residual that follows the person's twist and pull can steer. Evaluation uses 0.
+    reference_yaw_rate: tuple[float, float] = (0.0, 0.0)
     max_root_pos_error: float = 1.0  # m
     max_root_rot_error: float = 1.5707963  # rad (pi/2)
     joint_limit_margin: float = 0.02  # rad beyond the limit ends the episode
@@ -121,6 +127,8 @@ class EpisodeConfig:
             return "episode.reference_init_prob must be in [0, 1]"
         if not 0.0 < self.reference_rate[0] <= self.reference_rate[1]:
             return "episode.reference_rate must be [low, high] with 0 < low <= high"
+        if not self.reference_yaw_rate[0] <= self.reference_yaw_rate[1]:
+            return "episode.reference_yaw_rate must be [low, high] (rad/s) with low <= high"
         return None
 
 

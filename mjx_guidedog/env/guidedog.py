@@ -55,12 +55,15 @@ BASE_OBS_DIM = HISTORY * (12 + 4 + 12) + len(FUTURE_STEPS) * FRAME_DIM  # = 160
 
 @flax.struct.dataclass
 class Anchor:
-    """Maps clip coordinates to the world: world = robot_xy + Rz(dyaw) (clip_xy - clip_xy0)."""
+    """Maps clip coordinates to the world: world = robot_xy + Rz(dyaw) (clip_xy - clip_xy0), and
+    with a turning reference (episode.reference_yaw_rate) the heading turned by the yaw rate x the
+    time since the anchor was set."""
 
     robot_xy: jax.Array  # (2,)
     clip_xy: jax.Array  # (2,)
     dyaw: jax.Array  # ()
     cycle: jax.Array  # () int32: the clip cycle this anchor was set in
+    clip_t: jax.Array  # () s, the clip time at which it was set
 
 
 @flax.struct.dataclass
@@ -69,6 +72,7 @@ class EnvExtras:
     episode_limit: jax.Array  # () int32 time limit of this episode (control steps)
     t_ref0: jax.Array  # () s, the clip time at the episode start (random start phase)
     ref_rate: jax.Array  # () playback rate of the clip this episode (episode.reference_rate)
+    ref_yaw_rate: jax.Array  # () rad/s the reference turns at this episode (episode.reference_yaw_rate)
     anchor: Anchor
     filt: control.FilterState
     prev_target: jax.Array  # (12,) filtered target at the previous control step (rad)
@@ -117,6 +121,10 @@ class GuideDogEnv(Env):
             clip = motion.load_clip(cfg.motion_file or default_clip_path())
         self.clip = clip
         self.clip_duration = motion.duration(clip)
+        # the clip's mean root velocity in the plane (m per clip second): a turning reference bends
+        # this straight progress into an arc and turns the sway about it with the heading
+        ends = motion.frame_at(clip, jnp.asarray([0.0, self.clip_duration]))
+        self.clip_mean_vel = np.asarray(ends.root_pos[1, :2] - ends.root_pos[0, :2]) / self.clip_duration
         # gait force bank (only loaded when a mode uses it)
         gain, mask = 0.0, np.zeros(3)
         if cfg.perturb.mode in ("gait", "both"):
@@ -185,17 +193,32 @@ class GuideDogEnv(Env):
     # ------------------------------------------------------------------------------- reference
     def reference(self, ex: EnvExtras, t_clip) -> motion.RefFrame:
         """The reference at clip time(s) t_clip in world coordinates (anchored); velocities at the
-        episode's playback rate."""
+        episode's playback rate. A turning reference (yaw rate w) is turned by theta = w x the real
+        time since the anchor; of its displacement from the anchor, the clip's mean progress is
+        bent into the arc (rotated by theta / 2, shortened by sinc(theta / 2): exact for straight
+        motion at constant speed) and the sway about it turned by theta, so that the path's
+        velocity is the clip's turned with the heading to within w x the sway (~0.01 m/s)."""
         f = motion.frame_at(self.clip, t_clip)
         a = ex.anchor
-        xy = a.robot_xy + _rz2(a.dyaw, f.root_pos[..., :2] - a.clip_xy)
-        turn = Q.from_yaw(a.dyaw)
+        d = f.root_pos[..., :2] - a.clip_xy
+        heading = jnp.broadcast_to(a.dyaw, jnp.shape(t_clip))
+        spin = jnp.zeros(jnp.shape(t_clip) + (3,))
+        if self.cfg.episode.reference_yaw_rate != (0.0, 0.0):  # static: the reference as before when off
+            theta = ex.ref_yaw_rate * (t_clip - a.clip_t) / ex.ref_rate
+            half = 0.5 * theta
+            chord = jnp.where(jnp.abs(half) < 1e-4, 1.0, jnp.sin(half) / jnp.where(half == 0, 1.0, half))
+            progress = jnp.asarray(self.clip_mean_vel, jnp.float32) * (t_clip - a.clip_t)[..., None]
+            d = _rz2(half, progress * chord[..., None]) + _rz2(theta, d - progress)
+            heading = heading + theta
+            spin = spin.at[..., 2].set(ex.ref_yaw_rate)
+        xy = a.robot_xy + _rz2(a.dyaw, d)
+        turn = Q.from_yaw(heading)
         return motion.RefFrame(
             root_pos=jnp.concatenate([xy, f.root_pos[..., 2:]], -1),
             root_quat=Q.mul(turn, f.root_quat),
             joints=f.joints,
             root_lin_vel=Q.rotate(turn, f.root_lin_vel) * ex.ref_rate,
-            root_ang_vel=Q.rotate(turn, f.root_ang_vel) * ex.ref_rate,
+            root_ang_vel=Q.rotate(turn, f.root_ang_vel) * ex.ref_rate + spin,
             joint_vel=f.joint_vel * ex.ref_rate,
         )
 
@@ -208,7 +231,8 @@ class GuideDogEnv(Env):
         f = motion.frame_at(self.clip, t_clip)
         cycle = jnp.floor(t_clip / self.clip_duration).astype(jnp.int32)
         return Anchor(robot_xy=qpos[0:2], clip_xy=f.root_pos[:2],
-                      dyaw=Q.yaw(qpos[3:7]) - Q.yaw(f.root_quat), cycle=cycle)
+                      dyaw=Q.yaw(qpos[3:7]) - Q.yaw(f.root_quat), cycle=cycle,
+                      clip_t=jnp.asarray(t_clip, jnp.float32))
 
     # ---------------------------------------------------------------------------- observation
     def sensor(self, qpos, qvel) -> jax.Array:
@@ -278,12 +302,17 @@ class GuideDogEnv(Env):
         rate = jnp.asarray(lo, jnp.float32)
         if hi > lo:  # static: no extra draw (and the same PRNG stream as before) at a fixed rate
             rate = jax.random.uniform(jax.random.fold_in(k_phase, 2), (), minval=lo, maxval=hi)
+        lo, hi = self.cfg.episode.reference_yaw_rate
+        yaw_rate = jnp.asarray(lo, jnp.float32)
+        if hi > lo:
+            yaw_rate = jax.random.uniform(jax.random.fold_in(k_phase, 3), (), minval=lo, maxval=hi)
         p_ref = self.cfg.episode.reference_init_prob
         if p_ref > 0:  # static: no cost when off
             f = motion.frame_at(self.clip, t0)
             q_ref = qpos.at[0:2].set(0.0).at[2].set(f.root_pos[2]).at[3:7].set(f.root_quat).at[self.qadr].set(f.joints)
             v_ref = jnp.zeros_like(qvel).at[0:3].set(f.root_lin_vel * rate).at[3:6].set(
-                Q.rotate_inv(f.root_quat, f.root_ang_vel) * rate).at[self.dadr].set(f.joint_vel * rate)
+                Q.rotate_inv(f.root_quat, f.root_ang_vel) * rate
+                + Q.rotate_inv(f.root_quat, jnp.array([0.0, 0.0, 1.0])) * yaw_rate).at[self.dadr].set(f.joint_vel * rate)
             use = jax.random.uniform(jax.random.fold_in(k_phase, 1)) < p_ref
             qpos, qvel = jnp.where(use, q_ref, qpos), jnp.where(use, v_ref, qvel)
             data = data.replace(qpos=qpos, qvel=qvel)
@@ -297,6 +326,7 @@ class GuideDogEnv(Env):
             episode_limit=self._episode_limit(step_count),
             t_ref0=t0,
             ref_rate=rate,
+            ref_yaw_rate=yaw_rate,
             anchor=self._anchor(qpos, t0),
             filt=control.filter_init(q),
             prev_target=q,
@@ -314,7 +344,7 @@ class GuideDogEnv(Env):
         obs = self._obs(ex, qpos, t0)
         zero = jnp.asarray(0.0)
         metrics = {f"reward/{k}": zero for k in rewards.TERMS}
-        metrics.update({k: zero for k in ("forward_speed", "handle_force", "push_force", "fell",
+        metrics.update({k: zero for k in ("forward_speed", "yaw_rate", "handle_force", "push_force", "fell",
                                           "truncated", "unstable", "episode_return",
                                           "episode_length", "label")})
         metrics.update({f"fail/{k}": zero for k in FAIL_CAUSES})
@@ -429,6 +459,7 @@ class GuideDogEnv(Env):
         metrics = {f"reward/{k}": jnp.where(unstable, 0.0, v) for k, v in terms.items()}
         metrics.update({
             "forward_speed": jnp.dot(v_world[:2], heading),
+            "yaw_rate": Q.rotate(quat, qvel[3:6])[2],  # rad/s about the world z (free-joint omega is local)
             "handle_force": jnp.linalg.norm(f_handle),
             "push_force": jnp.linalg.norm(push_f),
             "fell": failed.astype(jnp.float32),
