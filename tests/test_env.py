@@ -416,6 +416,66 @@ def test_reference_yaw_rate_turns_the_reference_consistently():
         config_lib.override(EnvConfig(), ["episode.reference_yaw_rate=[0.5,-0.5]"])
 
 
+def test_reference_command_equals_the_fixed_rate_reference():
+    """episode.reference_command: a constant command from the first step is the episode played at
+    that rate and yaw rate (the same observations and rewards; re-anchoring on the reference every
+    step composes to the same path); u = 0 is the clip as recorded; a 12-entry action keeps the
+    command; a command without the flag is refused."""
+    import dataclasses
+
+    from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
+
+    rng = dict(reference_rate=(0.6, 1.2), reference_yaw_rate=(-0.4, 0.4))
+    ep = EpisodeConfig()  # the settled default pose: the same start whatever the rate
+    env_c = GuideDogEnv(EnvConfig(episode=dataclasses.replace(ep, reference_command=True, **rng)))
+    rate, w = env_c.command_values(jnp.array([-0.5, 0.75]))
+    assert float(rate) == pytest.approx(0.8) and float(w) == pytest.approx(0.3)
+    r0, w0 = env_c.command_values(jnp.zeros(2))
+    assert float(r0) == 1.0 and float(w0) == 0.0
+    env_f = GuideDogEnv(EnvConfig(episode=dataclasses.replace(ep, reference_rate=(0.8, 0.8),
+                                                              reference_yaw_rate=(0.3, 0.3))))
+    sc = jax.jit(lambda k: env_c.reset(k, start_phase=0.1))(jax.random.PRNGKey(0))
+    sf = jax.jit(lambda k: env_f.reset(k, start_phase=0.1))(jax.random.PRNGKey(0))
+    assert float(sc.info["env"].ref_rate) == 1.0 and float(sc.info["env"].ref_yaw_rate) == 0.0
+    step_c, step_f = jax.jit(env_c.step), jax.jit(env_f.step)
+    act = jax.jit(lambda s: _replay_action(env_f, s))
+    u = jnp.array([-0.5, 0.75])
+    hist = 3 * (12 + 4 + 12)
+    compared = 0
+    for i in range(25):  # across a cycle wrap (re-anchored to the robot in both)
+        a = act(sf)
+        # the first command is only applied at the first step: from then on the same reference
+        if i:
+            np.testing.assert_allclose(sc.obs, sf.obs, atol=2e-3)
+        sc = step_c(sc, jnp.concatenate([a, u]) if i < 3 else a)  # later 12-entry actions keep it
+        sf = step_f(sf, a)
+        assert float(sc.done) == float(sf.done)
+        np.testing.assert_allclose(sc.reward, sf.reward, atol=2e-3)
+        np.testing.assert_allclose(sc.obs[:hist], sf.obs[:hist], atol=1e-4)
+        compared += 1
+        if float(sf.done):
+            break
+    assert compared >= 10
+    assert float(sc.info["env"].ref_rate) == pytest.approx(0.8)
+    # a change of command mid-episode: the clip time and the reference (position, heading) go on
+    # from where they were, then advance at the new rate and turn at the new yaw rate
+    ex1 = env_c.command_reference(sc.info["env"], 5, jnp.float32(0.8), jnp.float32(0.3))
+    ex2 = env_c.command_reference(ex1, 9, jnp.float32(1.2), jnp.float32(-0.2))
+    t9 = env_c.clip_time(ex1, 9)
+    assert float(env_c.clip_time(ex2, 9)) == pytest.approx(float(t9), abs=1e-6)
+    assert float(env_c.clip_time(ex2, 12)) == pytest.approx(float(t9) + 3 * env_c.ctrl_dt * 1.2, abs=1e-5)
+    before, after = env_c.reference(ex1, t9), env_c.reference(ex2, t9)
+    np.testing.assert_allclose(after.root_pos, before.root_pos, atol=1e-5)
+    assert float(Q.angle_between(after.root_quat, before.root_quat)) < 1e-3
+    later = env_c.reference(ex2, env_c.clip_time(ex2, 12))
+    turned = float(Q.yaw(later.root_quat) - Q.yaw(after.root_quat)) - float(
+        Q.yaw(frame_at(env_c.clip, env_c.clip_time(ex2, 12)).root_quat) - Q.yaw(frame_at(env_c.clip, t9).root_quat))
+    assert turned == pytest.approx(-0.2 * 3 * env_c.ctrl_dt, abs=1e-4)
+    with pytest.raises(ValueError, match="reference_command"):
+        env_f.step(sf, jnp.zeros(14))
+    assert EpisodeConfig(reference_command=True, reference_rate=(1.1, 1.2)).validate() is not None
+
+
 def test_reactive_feedback_force_vanishes_when_the_robot_follows():
     from mjx_guidedog.env.config import PerturbConfig
 

@@ -109,6 +109,12 @@ class EpisodeConfig:
     # heading. A base that can turn and change speed on command (with reference_rate) is what a
     # residual that follows the person's twist and pull can steer. Evaluation uses 0.
     reference_yaw_rate: tuple[float, float] = (0.0, 0.0)
+    # Commanded reference: env.step also takes an action of 12 + 2 entries, the last two a command
+    # u in [-1, 1]^2 that sets the clip's rate and yaw rate from this step on (u = 0: rate 1, not
+    # turning; u = +-1: the ends of reference_rate / reference_yaw_rate), the reference continuing
+    # from where it is. Episodes start at rate 1, not turning. For a controller on top of a base
+    # pre-trained over those ranges (the residual stage's `command`).
+    reference_command: bool = False
     max_root_pos_error: float = 1.0  # m
     max_root_rot_error: float = 1.5707963  # rad (pi/2)
     joint_limit_margin: float = 0.02  # rad beyond the limit ends the episode
@@ -129,6 +135,9 @@ class EpisodeConfig:
             return "episode.reference_rate must be [low, high] with 0 < low <= high"
         if not self.reference_yaw_rate[0] <= self.reference_yaw_rate[1]:
             return "episode.reference_yaw_rate must be [low, high] (rad/s) with low <= high"
+        if self.reference_command and not (self.reference_rate[0] <= 1.0 <= self.reference_rate[1]
+                                           and self.reference_yaw_rate[0] <= 0.0 <= self.reference_yaw_rate[1]):
+            return "episode.reference_command needs reference_rate around 1 and reference_yaw_rate around 0"
         return None
 
 

@@ -51,6 +51,7 @@ FUTURE_STEPS = (1, 2, 10, 30)  # reference frames ahead, in control steps
 FRAME_DIM = 19  # relative root position 3 + heading-free root quaternion 4 + 12 joints
 FAIL_CAUSES = ("contact", "root_pos", "root_rot", "joint_limit", "unstable")
 BASE_OBS_DIM = HISTORY * (12 + 4 + 12) + len(FUTURE_STEPS) * FRAME_DIM  # = 160
+COMMAND_DIM = 2  # the optional reference command after the 12 joint actions (episode.reference_command)
 
 
 @flax.struct.dataclass
@@ -203,8 +204,8 @@ class GuideDogEnv(Env):
         d = f.root_pos[..., :2] - a.clip_xy
         heading = jnp.broadcast_to(a.dyaw, jnp.shape(t_clip))
         spin = jnp.zeros(jnp.shape(t_clip) + (3,))
-        if self.cfg.episode.reference_yaw_rate != (0.0, 0.0):  # static: the reference as before when off
-            theta = ex.ref_yaw_rate * (t_clip - a.clip_t) / ex.ref_rate
+        if self.turning:  # static: the reference as before when off
+            theta = self._turned(ex, t_clip)
             half = 0.5 * theta
             chord = jnp.where(jnp.abs(half) < 1e-4, 1.0, jnp.sin(half) / jnp.where(half == 0, 1.0, half))
             progress = jnp.asarray(self.clip_mean_vel, jnp.float32) * (t_clip - a.clip_t)[..., None]
@@ -221,6 +222,36 @@ class GuideDogEnv(Env):
             root_ang_vel=Q.rotate(turn, f.root_ang_vel) * ex.ref_rate + spin,
             joint_vel=f.joint_vel * ex.ref_rate,
         )
+
+    @property
+    def turning(self) -> bool:
+        return self.cfg.episode.reference_yaw_rate != (0.0, 0.0)
+
+    def _turned(self, ex: EnvExtras, t_clip):
+        """Heading the reference has turned since its anchor at clip time t_clip (rad)."""
+        return ex.ref_yaw_rate * (t_clip - ex.anchor.clip_t) / ex.ref_rate
+
+    def command_values(self, u):
+        """Command u in [-1, 1]^2 -> (rate, yaw rate rad/s): 0 = (1, 0), +-1 = the ends of
+        episode.reference_rate / reference_yaw_rate, linear in between on either side."""
+        u = jnp.clip(u, -1.0, 1.0)
+        (lo, hi), (wlo, whi) = self.cfg.episode.reference_rate, self.cfg.episode.reference_yaw_rate
+        rate = 1.0 + jnp.where(u[0] >= 0, u[0] * (hi - 1.0), u[0] * (1.0 - lo))
+        yaw_rate = jnp.where(u[1] >= 0, u[1] * whi, -u[1] * wlo)
+        return rate, yaw_rate
+
+    def command_reference(self, ex: EnvExtras, steps, rate, yaw_rate) -> EnvExtras:
+        """From control step `steps` of the episode on, play the clip at `rate` turning at
+        `yaw_rate`, continuing from where the reference is now: re-anchored on the reference
+        itself (its position and heading at the current clip time), the start time shifted so
+        that the clip time is continuous. The cycle wrap still re-anchors it to the robot."""
+        t = self.clip_time(ex, steps)
+        ref = self.reference(ex, t)
+        f = motion.frame_at(self.clip, t)
+        heading = ex.anchor.dyaw + (self._turned(ex, t) if self.turning else 0.0)
+        anchor = Anchor(robot_xy=ref.root_pos[:2], clip_xy=f.root_pos[:2], dyaw=heading, cycle=ex.anchor.cycle,
+                        clip_t=t)
+        return ex.replace(anchor=anchor, t_ref0=t - steps * self.ctrl_dt * rate, ref_rate=rate, ref_yaw_rate=yaw_rate)
 
     def clip_time(self, ex: EnvExtras, steps) -> jax.Array:
         """Clip time (s) after `steps` control steps of this episode (at rate 1 exactly
@@ -298,11 +329,11 @@ class GuideDogEnv(Env):
         t0 = jax.random.uniform(k_phase, (), minval=0.0, maxval=self.cfg.episode.start_phase_max_s)
         if start_phase is not None:
             t0 = jnp.asarray(start_phase, jnp.float32)
-        lo, hi = self.cfg.episode.reference_rate
+        lo, hi = (1.0, 1.0) if self.cfg.episode.reference_command else self.cfg.episode.reference_rate
         rate = jnp.asarray(lo, jnp.float32)
         if hi > lo:  # static: no extra draw (and the same PRNG stream as before) at a fixed rate
             rate = jax.random.uniform(jax.random.fold_in(k_phase, 2), (), minval=lo, maxval=hi)
-        lo, hi = self.cfg.episode.reference_yaw_rate
+        lo, hi = (0.0, 0.0) if self.cfg.episode.reference_command else self.cfg.episode.reference_yaw_rate
         yaw_rate = jnp.asarray(lo, jnp.float32)
         if hi > lo:
             yaw_rate = jax.random.uniform(jax.random.fold_in(k_phase, 3), (), minval=lo, maxval=hi)
@@ -354,7 +385,15 @@ class GuideDogEnv(Env):
 
     # ------------------------------------------------------------------------------------- step
     def step(self, state: State, action: jax.Array) -> State:
+        """One control step. `action`: 12 normalised joint actions, or with
+        episode.reference_command 12 + COMMAND_DIM (the last two a reference command, see
+        command_values; a 12-entry action leaves the command as it is)."""
         ex: EnvExtras = state.info["env"]
+        if action.shape[-1] == 12 + COMMAND_DIM:  # static (shape)
+            if not self.cfg.episode.reference_command:
+                raise ValueError("a reference command in the action needs env.episode.reference_command=true")
+            ex = self.command_reference(ex, state.info["steps"], *self.command_values(action[12:]))
+            action = action[:12]
         data = state.pipeline_state
         rng, k_pert, k_reset = jax.random.split(state.info["rng"], 3)
         mx = randomization.apply(self.mx, ex.dr)
