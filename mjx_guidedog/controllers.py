@@ -43,9 +43,15 @@ def residual_observation(base_actor, base_norm, obs, prob):
 
 
 def compose(a_base, delta, prob, scale: float, gate: bool):
-    """Final action: the base action plus the scaled correction, gated by P(human) when `gate`."""
+    """Final action: the base action plus the scaled correction, gated by P(human) when `gate`.
+    A correction with 12 + 2 entries also carries a reference command (the env's
+    episode.reference_command), gated the same way: with no human force (P ~ 0) the command is 0,
+    the clip as recorded."""
     g = prob[..., None] if gate else 1.0
-    return jnp.clip(a_base + scale * g * delta, -1.0, 1.0)
+    a = jnp.clip(a_base + scale * g * delta[..., :12], -1.0, 1.0)
+    if delta.shape[-1] > 12:
+        a = jnp.concatenate([a, jnp.clip(g * delta[..., 12:], -1.0, 1.0)], -1)
+    return a
 
 
 @dataclasses.dataclass(frozen=True)

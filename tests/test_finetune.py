@@ -105,6 +105,35 @@ def test_gated_composition():
     np.testing.assert_allclose(compose(a_base, delta, jnp.array([1.0]), 0.3, True), a_base + 0.3)
     np.testing.assert_allclose(compose(a_base, delta, jnp.array([0.0]), 0.3, False), a_base + 0.3)
     assert float(jnp.max(compose(a_base, 10 * delta, jnp.array([1.0]), 0.3, True))) == 1.0  # clipped
+    # with a reference command (2 more entries): gated the same way, not scaled, clipped to [-1, 1]
+    cmd = jnp.concatenate([delta, jnp.array([[0.5, -2.0]])], -1)
+    np.testing.assert_allclose(compose(a_base, cmd, jnp.array([0.0]), 0.3, True)[:, 12:], [[0.0, 0.0]])
+    np.testing.assert_allclose(compose(a_base, cmd, jnp.array([0.5]), 0.3, True)[:, 12:], [[0.25, -1.0]])
+    np.testing.assert_allclose(compose(a_base, cmd, jnp.array([1.0]), 0.3, True)[:, :12], a_base + 0.3)
+
+
+def test_residual_commands_the_reference(base_policy):
+    """env.episode.reference_command: the residual's action has 12 + 2 entries and its
+    exploration really moves the envs' clip rate and yaw rate inside the configured ranges (the
+    base reads them through its reference)."""
+    from mjx_guidedog.stages import pretrained, residual
+
+    smoke = residual.PRESETS["smoke"]
+    ep = dataclasses.replace(smoke.env.episode, reference_command=True, reference_rate=(0.6, 1.2),
+                             reference_yaw_rate=(-0.4, 0.4))
+    cfg = dataclasses.replace(smoke, init=str(base_policy), env=dataclasses.replace(smoke.env, episode=ep),
+                              gate_by_classifier=False)
+    trainer = residual.ResidualTrainer(cfg, pretrained.load(base_policy), None)
+    assert trainer.act_dim == 14
+    ts = trainer.init(jax.random.PRNGKey(0))
+    ts, _ = trainer.collect_random(ts)
+    ts, metrics = trainer.iterate(ts)
+    ex = ts.env.info["env"]
+    rate, yaw = np.asarray(ex.ref_rate), np.asarray(ex.ref_yaw_rate)
+    assert np.all((rate >= 0.6) & (rate <= 1.2)) and np.any(np.abs(rate - 1.0) > 1e-3)
+    assert np.all(np.abs(yaw) <= 0.4) and np.any(np.abs(yaw) > 1e-3)
+    assert ts.buffer.data.action.shape[-1] == 14 and np.isfinite(float(metrics["critic_loss"]))
+    assert 0.6 <= float(metrics["reference_rate"]) <= 1.2
 
 
 def test_follow_evaluation_measures_force_and_direction(base_policy):

@@ -44,7 +44,7 @@ from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
 from ..controllers import ClassifierHook, PolicyController, ResidualController, compose, residual_observation
 from ..env import BatchedEnv, EnvConfig, EpisodeConfig, GuideDogEnv, PerturbConfig, RandomizationConfig, RewardConfig
-from ..env.guidedog import BASE_OBS_DIM
+from ..env.guidedog import BASE_OBS_DIM, COMMAND_DIM
 from ..errors import GuidedogInputError
 from ..evaluation import eval_env_config, summarize
 from . import backend_is_accelerator, pretrained
@@ -161,7 +161,10 @@ class ResidualTrainer(MeshParallel):
         self.base_actor, self.base_norm = pre.actor, pre.norm
         feat_dim = pretrained.hidden_widths(pre.actor)[-1]  # the base's feature vector: its last hidden layer
         self.res_obs_dim = 12 + feat_dim + 1
-        self.act_dim = 12
+        # env.episode.reference_command: the residual also commands the base's reference (clip
+        # rate and yaw rate, 2 more action entries gated like the correction), so speed and heading
+        # changes can come from a base pre-trained over those ranges instead of a new gait
+        self.act_dim = 12 + (COMMAND_DIM if cfg.env.episode.reference_command else 0)
         self.agent = REDQ(cfg.redq, self.res_obs_dim, self.act_dim, axis_name=self.axis)
         self.cls_params0, meta = cls_init if cls_init else (None, {})
         self.window = int(meta.get("window") or cfg.classifier_window)
@@ -240,7 +243,8 @@ class ResidualTrainer(MeshParallel):
             m = {"reward": nxt.reward, "done": nxt.done, "fell": nxt.metrics["fell"],
                  "ep_return_sum": nxt.metrics["episode_return"], "ep_length_sum": nxt.metrics["episode_length"],
                  "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"],
-                 "handle_force": nxt.metrics["handle_force"], "residual": jnp.mean(jnp.abs(a - a_base), -1),
+                 "handle_force": nxt.metrics["handle_force"], "residual": jnp.mean(jnp.abs(a[..., :12] - a_base), -1),
+                 "ref_rate": nxt.info["env"].ref_rate, "ref_yaw_rate": jnp.abs(nxt.info["env"].ref_yaw_rate),
                  "p_human_sum": p_next * lab, "p_other_sum": p_next * (1 - lab), "human_steps": lab}
             return (nxt, cls_carry, fring, lring, age), (tr, m)
 
@@ -266,6 +270,7 @@ class ResidualTrainer(MeshParallel):
                    "ep_return_sum": s("ep_return_sum"), "ep_length_sum": s("ep_length_sum"),
                    "forward_speed": mean(ms["forward_speed"]), "unstable": s("unstable"),
                    "handle_force": mean(ms["handle_force"]), "residual_size": mean(ms["residual"]),
+                   "reference_rate": mean(ms["ref_rate"]), "reference_abs_yaw_rate": mean(ms["ref_yaw_rate"]),
                    "p_when_human": s("p_human_sum") / jnp.maximum(s("human_steps"), 1.0),
                    "p_when_not": s("p_other_sum") / jnp.maximum(n_steps - s("human_steps"), 1.0),
                    "window_usable": mean(weight)}
