@@ -5,10 +5,13 @@ A controller has
     act(carry, state, key) -> action            (the batched env state before a step)
     observe(carry, state) -> (carry, state)     (after env.step: stream the classifier, write
                                                  P(human) into the state / observation)
-Three kinds (PAPER Fig. 5 and the fine-tuning variants):
+Three kinds (PAPER Fig. 5 and the fine-tuning variants), and an oracle:
     PolicyController     a policy bundle (pre-trained: 160-D obs; fine-tuned: + classifier slot)
     ResidualController   a frozen base policy + a residual actor that corrects its action from
                          (base action, base features, classifier output), gated by P(human)
+    IntentCommandController  a policy + the reference command the feedback intent asks for, read
+                         from the env's privileged perturbation state (env.episode.reference_command):
+                         what commanding the base's reference alone could do for following
 Everything is jittable; the classifier is optional for PolicyController.
 """
 
@@ -115,3 +118,23 @@ class ResidualController:
 
     def observe(self, carry, state):
         return self.classifier.observe(self.env, carry, state)
+
+
+class IntentCommandController(PolicyController):
+    """Oracle: the policy's action plus, while a feedback force acts, the full reference command
+    its intent asks for (pull back: the slowest rate, push forward: the fastest, twist left /
+    right: the largest yaw rate that way; `gain` scales it), zero otherwise. It reads the intent
+    from the perturbation state, which no deployed controller has: an upper bound for a residual
+    that commands the reference."""
+
+    # (rate, yaw) command per intent: pull back, push forward, twist left, twist right
+    COMMANDS = ((-1.0, 0.0), (1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+
+    def __init__(self, env, policy, gain: float = 1.0):
+        super().__init__(env, policy)
+        self.gain = gain
+
+    def act(self, carry, state, key):
+        fb = state.info["env"].perturb.feedback
+        u = jnp.asarray(self.COMMANDS)[fb.intent] * (self.gain * fb.interval.active)[..., None]
+        return jnp.concatenate([super().act(carry, state, key), u], -1)

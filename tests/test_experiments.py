@@ -245,6 +245,24 @@ def test_reference_speed_tiny(tmp_path):
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
 
+def test_command_oracle_tiny(tmp_path):
+    """The oracle really commands the reference: on the same episodes its motion differs from the
+    base policy's; one row per controller; bad ranges are refused before anything is written."""
+    out = tmp_path / "co"
+    r = _script("command_oracle.py", "--tiny", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((out / "command_oracle.json").read_text())["results"]
+    assert set(res) == {"base", "oracle x1"}
+    assert res["base"]["episodes_with_feedback"] > 0
+    assert res["base"]["along_command"]["mean"] != res["oracle x1"]["along_command"]["mean"]
+    md = (out / "command_oracle.md").read_text()
+    assert "Command: `python experiments/command_oracle.py --tiny" in md and len(_rows(md)) == 3
+    assert _png_ok(out / "command_oracle.png")
+    for bad in (["--rates", "1.1", "1.2"], ["--yaw-rates", "0.1", "0.4"], ["--gains", "0"]):
+        r = _script("command_oracle.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
+        assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
+
+
 def test_classifier_scaling_table_and_plot(tmp_path):
     """The scaling page from the committed CPU classifier runs: sorted by env steps, the seen set
     shown where a run has one, a clear error for a folder without results."""

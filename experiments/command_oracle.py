@@ -1,0 +1,166 @@
+"""How well could a base policy follow the person if its reference were commanded perfectly?
+
+    python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
+        [--gains 0.5 1] [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
+
+The residual stage can command the base's reference (env.episode.reference_command: the clip's
+rate and yaw rate) as well as correct its joint actions. Before training a residual to do that,
+this script measures what the command alone is worth: the follow evaluation
+(mjx_guidedog/follow_eval.py: 1 s walking, then 4 s of one reactive feedback intent, DR off,
+deterministic policy, the residual preset's feedback forces) of
+  base      the policy alone (the clip as recorded: rate 1, straight)
+  oracle    the policy with the command the intent asks for while the force acts, scaled by
+            each `--gains` value (controllers.IntentCommandController: pull back -> the slowest
+            rate, push forward -> the fastest, twist -> the largest yaw rate that way)
+The oracle reads the intent from the simulator's perturbation state, which no deployed controller
+has: it bounds what a command-giving residual can reach with this base. A base pre-trained on one
+rate and a straight clip falls at any other (experiments/reference_speed.py), so the oracle only
+helps a base pre-trained over the ranges (env.episode.reference_rate / reference_yaw_rate).
+
+Outputs in OUT_DIR: command_oracle.md (command, machine, device, wall time, table),
+command_oracle.png (force, falls and motion along the command per intent), command_oracle.json.
+--tiny (CI, CPU): gain 1, 4 episodes x 60 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import paper_tables as pt  # noqa: E402
+
+WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
+FULL = {"gains": [0.5, 1.0], "episodes": 100, "steps": 165, "out_dir": pt.HERE / "results" / "command_oracle"}
+TINY = {"gains": [1.0], "episodes": 4, "steps": 60, "out_dir": Path("runs") / "command_oracle_tiny"}
+INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("--tiny", action="store_true", help="CPU-sized CI version")
+    p.add_argument("--policy", type=Path, default=WALKING, help="policy.msgpack (default: the walking H100 policy)")
+    p.add_argument("--rates", type=float, nargs=2, default=[0.6, 1.2], metavar=("SLOWEST", "FASTEST"),
+                   help="the command's clip-rate range (must hold 1)")
+    p.add_argument("--yaw-rates", type=float, nargs=2, default=[-0.4, 0.4], metavar=("RIGHT", "LEFT"),
+                   help="the command's yaw-rate range (rad/s, must hold 0)")
+    p.add_argument("--gains", type=float, nargs="+", default=None, help="oracle command scales in (0, 1]")
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out-dir", type=Path, default=None)
+    a = p.parse_args(argv)
+    base = TINY if a.tiny else FULL
+    for k in ("gains", "episodes", "steps", "out_dir"):
+        if getattr(a, k) is None:
+            setattr(a, k, base[k])
+    if a.episodes < 1 or a.steps < 40:
+        p.error("--episodes must be >= 1 and --steps >= 40 (the feedback begins after 1 s = 30 steps)")
+    if not 0 < a.rates[0] <= 1.0 <= a.rates[1]:
+        p.error("--rates must be SLOWEST FASTEST with 0 < SLOWEST <= 1 <= FASTEST")
+    if not a.yaw_rates[0] <= 0.0 <= a.yaw_rates[1]:
+        p.error("--yaw-rates must be RIGHT LEFT with RIGHT <= 0 <= LEFT")
+    if not a.gains or min(a.gains) <= 0 or max(a.gains) > 1:
+        p.error("--gains must be one or more values in (0, 1]")
+    if not a.policy.is_file():
+        p.error(f"--policy: {a.policy} does not exist")
+    return a
+
+
+def _num(x, fmt: str) -> str:
+    return "n/a" if x is None else format(x, fmt)
+
+
+def plot(results: dict, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from mjx_guidedog.metrics import save_figure
+
+    nan = lambda x: float("nan") if x is None else x
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    x = np.arange(len(INTENTS))
+    width = 0.8 / len(results)
+    for i, (label, s) in enumerate(results.items()):
+        off = (i - (len(results) - 1) / 2) * width
+        axes[0].bar(x + off, [nan(s[f"{n}_force"]) for n in INTENTS], width, label=label)
+        axes[1].bar(x + off, [nan(s[f"{n}_along"]) for n in INTENTS], width, label=label)
+        axes[2].bar(x + off, [sum(s[f"{n}_falls"].values()) / max(s[f"{n}_episodes"], 1) for n in INTENTS], width,
+                    label=label)
+    titles = ("mean handle force during feedback (N)", "motion along the command (m/s; twist: rad)",
+              "episodes that ended early")
+    for ax, t in zip(axes, titles):
+        ax.set_xticks(x, [n.replace("_", " ") for n in INTENTS])
+        ax.set(title=t)
+        ax.grid(alpha=0.3, axis="y")
+    axes[1].axhline(0, color="k", lw=0.8)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, png)
+
+
+def main(argv=None) -> int:
+    t0 = time.time()
+    a = parse_args(argv)
+    import jax
+
+    from mjx_guidedog import follow_eval, policy as policy_lib
+    from mjx_guidedog.controllers import IntentCommandController, PolicyController
+    from mjx_guidedog.env import GuideDogEnv
+    from mjx_guidedog.progress import Progress
+    from mjx_guidedog.stages.residual import residual_env
+
+    machine, device = pt.machine_description(), pt.jax_description()
+    pol = policy_lib.load(a.policy)
+    cfg = residual_env(dr=False)
+    cfg = dataclasses.replace(cfg, episode=dataclasses.replace(
+        cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates)))
+    env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)
+    ctrls = {"base": PolicyController(env, pol)}
+    ctrls.update({f"oracle x{g:g}": IntentCommandController(env, pol, g) for g in a.gains})
+    results = {}
+    bar = Progress(len(ctrls), unit="controllers", desc="command oracle")
+    for label, ctrl in ctrls.items():  # the same episodes (key) for every controller
+        per = jax.device_get(follow_eval.make_follow_eval(env, ctrl, a.episodes, a.steps)(jax.random.PRNGKey(a.seed)))
+        results[label] = follow_eval.finite(follow_eval.follow_summary(per, a.steps))
+        bar.update(1, controller=label)
+    bar.close()
+    wall = time.time() - t0
+    a.out_dir.mkdir(parents=True, exist_ok=True)
+    plot(results, a.out_dir / "command_oracle.png")
+    lines = ["# Following with a perfectly commanded reference (oracle)", "",
+             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             f"Policy `{pt.repo_path(a.policy)}`; {a.episodes} episodes of {a.steps} control steps: 1 s walking, then "
+             "up to 4 s of one reactive feedback intent (the residual preset's forces, DR off, deterministic "
+             f"policy, seed {a.seed}, the same episodes for every row). Command ranges: clip rate {a.rates[0]:g}-"
+             f"{a.rates[1]:g}, yaw rate {a.yaw_rates[0]:+g} to {a.yaw_rates[1]:+g} rad/s; the oracle gives the "
+             "intent's command x gain while the force acts (experiments/command_oracle.py).", "",
+             "| controller | mean handle force (N) | moved the commanded way | ended early | "
+             + " | ".join(f"{n.replace('_', ' ')}: force N / along" for n in INTENTS) + " |",
+             "|---|---|---|---|" + "---|" * len(INTENTS)]
+    for label, s in results.items():
+        per_intent = " | ".join(f"{_num(s[f'{n}_force'], '.1f')} / {_num(s[f'{n}_along'], '+.2f')}" for n in INTENTS)
+        lines.append(f"| {label} | {_num(s['force']['mean'], '.1f')} | {_num(s['followed_rate'], '.2f')} | "
+                     f"{_num(s['fell_rate'], '.2f')} | {per_intent} |")
+    lines += ["", "Along the command: pull / push in m/s of velocity change the way the hand moves, twist in rad "
+              "of heading change the way it pulls (> 0 = followed).", "",
+              "![command oracle](command_oracle.png)", ""]
+    (a.out_dir / "command_oracle.md").write_text("\n".join(lines))
+    (a.out_dir / "command_oracle.json").write_text(json.dumps(
+        {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
+         "policy": pt.repo_path(a.policy), "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rates": a.rates,
+         "yaw_rates": a.yaw_rates, "gains": a.gains, "results": results}, indent=2))
+    print(f"wrote {a.out_dir / 'command_oracle.md'} ({wall:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
