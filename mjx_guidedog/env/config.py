@@ -113,7 +113,7 @@ class EpisodeConfig:
     # u in [-1, 1]^2 that sets the clip's rate and yaw rate from this step on (u = 0: rate 1, not
     # turning; u = +-1: the ends of reference_rate / reference_yaw_rate), the reference continuing
     # from where it is. Episodes start at rate 1, not turning. For a controller on top of a base
-    # pre-trained over those ranges (the residual stage's `command`).
+    # pre-trained over those ranges (the residual stage then gives its policy the 2 extra entries).
     reference_command: bool = False
     max_root_pos_error: float = 1.0  # m
     max_root_rot_error: float = 1.5707963  # rad (pi/2)
