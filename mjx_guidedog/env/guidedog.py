@@ -192,14 +192,15 @@ class GuideDogEnv(Env):
         return "mjx"
 
     # ------------------------------------------------------------------------------- reference
-    def reference(self, ex: EnvExtras, t_clip) -> motion.RefFrame:
+    def reference(self, ex: EnvExtras, t_clip, frame: motion.RefFrame | None = None) -> motion.RefFrame:
         """The reference at clip time(s) t_clip in world coordinates (anchored); velocities at the
         episode's playback rate. A turning reference (yaw rate w) is turned by theta = w x the real
         time since the anchor; of its displacement from the anchor, the clip's mean progress is
         bent into the arc (rotated by theta / 2, shortened by sinc(theta / 2): exact for straight
         motion at constant speed) and the sway about it turned by theta, so that the path's
-        velocity is the clip's turned with the heading to within w x the sway (~0.01 m/s)."""
-        f = motion.frame_at(self.clip, t_clip)
+        velocity is the clip's turned with the heading to within w x the sway (~0.01 m/s).
+        `frame`: the clip's frame at t_clip when the caller has it already."""
+        f = motion.frame_at(self.clip, t_clip) if frame is None else frame
         a = ex.anchor
         d = f.root_pos[..., :2] - a.clip_xy
         heading = jnp.broadcast_to(a.dyaw, jnp.shape(t_clip))
@@ -207,7 +208,7 @@ class GuideDogEnv(Env):
         if self.turning:  # static: the reference as before when off
             theta = self._turned(ex, t_clip)
             half = 0.5 * theta
-            chord = jnp.where(jnp.abs(half) < 1e-4, 1.0, jnp.sin(half) / jnp.where(half == 0, 1.0, half))
+            chord = jnp.sinc(half / jnp.pi)  # sin(half) / half, 1 at 0
             progress = jnp.asarray(self.clip_mean_vel, jnp.float32) * (t_clip - a.clip_t)[..., None]
             d = _rz2(half, progress * chord[..., None]) + _rz2(theta, d - progress)
             heading = heading + theta
@@ -246,8 +247,8 @@ class GuideDogEnv(Env):
         itself (its position and heading at the current clip time), the start time shifted so
         that the clip time is continuous. The cycle wrap still re-anchors it to the robot."""
         t = self.clip_time(ex, steps)
-        ref = self.reference(ex, t)
         f = motion.frame_at(self.clip, t)
+        ref = self.reference(ex, t, frame=f)
         heading = ex.anchor.dyaw + (self._turned(ex, t) if self.turning else 0.0)
         anchor = Anchor(robot_xy=ref.root_pos[:2], clip_xy=f.root_pos[:2], dyaw=heading, cycle=ex.anchor.cycle,
                         clip_t=t)
@@ -329,14 +330,14 @@ class GuideDogEnv(Env):
         t0 = jax.random.uniform(k_phase, (), minval=0.0, maxval=self.cfg.episode.start_phase_max_s)
         if start_phase is not None:
             t0 = jnp.asarray(start_phase, jnp.float32)
-        lo, hi = (1.0, 1.0) if self.cfg.episode.reference_command else self.cfg.episode.reference_rate
-        rate = jnp.asarray(lo, jnp.float32)
-        if hi > lo:  # static: no extra draw (and the same PRNG stream as before) at a fixed rate
-            rate = jax.random.uniform(jax.random.fold_in(k_phase, 2), (), minval=lo, maxval=hi)
-        lo, hi = (0.0, 0.0) if self.cfg.episode.reference_command else self.cfg.episode.reference_yaw_rate
-        yaw_rate = jnp.asarray(lo, jnp.float32)
-        if hi > lo:
-            yaw_rate = jax.random.uniform(jax.random.fold_in(k_phase, 3), (), minval=lo, maxval=hi)
+        def draw(i, lo_hi):  # U(lo, hi); static: no extra draw (the same PRNG stream as before) when fixed
+            lo, hi = lo_hi
+            return jax.random.uniform(jax.random.fold_in(k_phase, i), (), minval=lo, maxval=hi) if hi > lo \
+                else jnp.asarray(lo, jnp.float32)
+
+        ep = self.cfg.episode  # commanded, episodes start at rate 1, straight
+        rate = draw(2, (1.0, 1.0) if ep.reference_command else ep.reference_rate)
+        yaw_rate = draw(3, (0.0, 0.0) if ep.reference_command else ep.reference_yaw_rate)
         p_ref = self.cfg.episode.reference_init_prob
         if p_ref > 0:  # static: no cost when off
             f = motion.frame_at(self.clip, t0)
