@@ -508,6 +508,39 @@ def test_reactive_feedback_force_vanishes_when_the_robot_follows():
             assert float(jnp.linalg.norm(p.handle_force(ps, jnp.asarray(0.0), pos, vel, cap=7.5))) == pytest.approx(7.5, rel=1e-4)
 
 
+def test_the_arm_filter_goes_along_with_the_handle_sway():
+    """feedback_arm_tau_s > 0: a handle that swings sideways +-3 cm and wobbles +-0.08 rad in
+    heading at the 1.6 Hz stride frequency, on a steady 0.9 m/s walk, with an intent of zero
+    velocity change: the unfiltered spring-damper fights the sway (tens of N), the filtered one
+    feels a fraction of it; a steady walk that follows the hand feels ~0 with the filter too."""
+    from mjx_guidedog.env.config import PerturbConfig
+
+    dt, f_hz, amp, wob = 0.033, 1.6, 0.03, 0.08
+    base = dict(mode="feedback", feedback_model="reactive", feedback_off_s=(2.0, 2.0), feedback_on_s=(3.0, 3.0),
+                feedback_slow_mps=0.0, feedback_fast_mps=0.0, feedback_turn_mps=0.0)
+
+    def mean_force(tau, sway):
+        p = perturbations.Perturber(PerturbConfig(**base, feedback_arm_tau_s=tau), dt, None, 0.0, np.zeros(3), [1])
+        w = 2 * np.pi * f_hz
+        motion = lambda t: (jnp.array([0.9 * t, sway * amp * np.sin(w * t)]),
+                            jnp.array([0.9, sway * amp * w * np.cos(w * t)]), jnp.asarray(sway * wob * np.sin(w * t)))
+        pos, vel, yaw = motion(0.0)
+        ps = p.init(jax.random.PRNGKey(0), jnp.zeros(12), jnp.asarray(0.26), pos, yaw, vel)
+        forces = []
+        for i in range(1, 150):  # 2 s off, then 3 s of feedback
+            if bool(ps.feedback.interval.active):
+                forces.append(float(jnp.linalg.norm(p.handle_force(ps, yaw, pos, vel))))
+            pos, vel, yaw = motion(i * dt)
+            ps = p.step(ps, jax.random.PRNGKey(i), jnp.zeros(12), jnp.asarray(0.26), pos, vel, yaw)
+        assert len(forces) > 60
+        return np.mean(forces)
+
+    raw, arm = mean_force(0.0, 1.0), mean_force(0.5, 1.0)
+    assert raw > 5.0 and arm < raw / 2
+    assert mean_force(0.5, 0.0) < 0.05  # no sway, dv = 0: the hand walks with the handle
+    assert PerturbConfig(feedback_arm_tau_s=-0.1).validate() is not None
+
+
 def test_feedback_cap_curriculum_schedule():
     import dataclasses
 

@@ -176,6 +176,14 @@ class PerturbConfig:
     feedback_slow_mps: float = 0.4
     feedback_fast_mps: float = 0.3
     feedback_turn_mps: float = 0.3
+    # The person's arm (reactive model): > 0 = the spring-damper acts on the handle's motion
+    # low-passed with this time constant (s), and the hand's velocity and heading at onset are the
+    # low-passed ones. A walking robot's handle sways within each stride (the trunk's yaw and roll
+    # wobble, 0.30 m behind its origin); a compliant arm goes along with that sway instead of
+    # resisting it at feedback_damping N s/m. With 0 (the unfiltered model) the sway and the
+    # stride-phase velocity at onset give ~19 N mean at the handle with no intent at all, as much
+    # as with one (experiments/intent_probe.py's page). 0 = off, exactly the unfiltered model.
+    feedback_arm_tau_s: float = 0.0
     # Force-cap curriculum (reactive model): the cap grows linearly from feedback_cap_start_n to
     # feedback_force_n[1] N over feedback_cap_env_steps env steps in all (0 = off: the full cap from
     # the start). Why: a pre-trained walker falls within 4 s in 12% of episodes at a 5 N cap but 60%
@@ -194,10 +202,18 @@ class PerturbConfig:
             return "perturb.gait_split must be train, heldout or all"
         if self.gait_gain_scale < 0:
             return "perturb.gait_gain_scale must be >= 0"
+        if self.feedback_arm_tau_s < 0:
+            return "perturb.feedback_arm_tau_s must be >= 0 (s; 0 = off)"
         if self.feedback_cap_env_steps < 0 or (self.feedback_cap_env_steps > 0 and not
                                                0 <= self.feedback_cap_start_n <= self.feedback_force_n[1]):
             return "perturb.feedback_cap_env_steps must be >= 0, and with it 0 <= feedback_cap_start_n <= feedback_force_n[1]"
         return None
+
+
+# The fine-tuning stages' perturbations: reactive feedback and random pushes, with the person's arm
+# low-passing the handle's motion over 0.5 s, about one 0.63 s pace cycle (the handle's sway at the
+# 1.6 Hz stride frequency reaches the hand at about 1/5).
+FINETUNE_PERTURB = PerturbConfig(mode="feedback+random", feedback_model="reactive", feedback_arm_tau_s=0.5)
 
 
 @dataclasses.dataclass(frozen=True)

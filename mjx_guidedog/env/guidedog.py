@@ -368,7 +368,10 @@ class GuideDogEnv(Env):
             torque=torque,
             torque_last=torque,
             handle_force=jnp.zeros(3),
-            perturb=self.perturber.init(k_pert, torque, qpos[2], self._handle(qpos)[:2], Q.yaw(qpos[3:7])),
+            # the person sets off at the clip's pace (its mean velocity at this rate, in the heading)
+            perturb=self.perturber.init(k_pert, torque, qpos[2], self._handle(qpos)[:2], Q.yaw(qpos[3:7]),
+                                        perturbations.heading_to_world(jnp.append(jnp.asarray(self.clip_mean_vel) * rate, 0.0),
+                                                                       Q.yaw(qpos[3:7]))[:2]),
             dr=dr,
             ep_return=jnp.asarray(0.0),
             classifier=jnp.asarray(0.0),

@@ -68,6 +68,13 @@ class FeedbackState:
     hand_vel: jax.Array  # (2,) its velocity (m/s), fixed from the onset
     ref_velocity: jax.Array  # (2,) robot velocity just before the onset (m/s): "follows" is measured against it
     ref_yaw: jax.Array  # () robot heading just before the onset (rad)
+    # the person's arm (feedback_arm_tau_s > 0): the handle's motion low-passed (first order, time
+    # constant feedback_arm_tau_s) and the robot's walking velocity and heading (two such stages in
+    # a row: the pace the person keeps beside the robot); unused when it is 0
+    arm_pos: jax.Array  # (2,) handle, world x, y (m)
+    arm_vel: jax.Array  # (2,) handle velocity: the filtered position's rate (m/s)
+    arm_robot_vel: jax.Array  # (2, 2) trunk velocity after the first and the second stage (m/s)
+    arm_heading: jax.Array  # (2, 2) cos, sin of the heading (filtered as a vector), both stages
 
 
 @flax.struct.dataclass
@@ -135,7 +142,8 @@ class Perturber:
         self.mask = jnp.asarray(gait_mask, jnp.float32)
         self.push_bodies = jnp.asarray(push_bodies, jnp.int32)
 
-    def init(self, key, torque: jax.Array, height: jax.Array, handle_xy=None, yaw=None) -> PerturbState:
+    def init(self, key, torque: jax.Array, height: jax.Array, handle_xy=None, yaw=None, velocity_xy=None) -> PerturbState:
+        """velocity_xy: the walking velocity the person sets off at (the arm filter's start)."""
         c, dt = self.cfg, self.ctrl_dt
         k = jax.random.split(key, 3)
         z = jnp.asarray(0, jnp.int32)
@@ -147,7 +155,15 @@ class Perturber:
                                    magnitude=jnp.asarray(0.0), ref_torque=torque, ref_height=height,
                                    hand_pos=jnp.zeros(2) if handle_xy is None else handle_xy,
                                    hand_vel=jnp.zeros(2), ref_velocity=jnp.zeros(2),
-                                   ref_yaw=jnp.asarray(0.0) if yaw is None else yaw),
+                                   ref_yaw=jnp.asarray(0.0) if yaw is None else yaw,
+                                   # the handle filter as if it had tracked that pace: lag v tau
+                                   arm_pos=(jnp.zeros(2) if handle_xy is None else handle_xy)
+                                   - (0.0 if velocity_xy is None else velocity_xy) * c.feedback_arm_tau_s,
+                                   arm_vel=jnp.zeros(2) if velocity_xy is None else velocity_xy,
+                                   arm_robot_vel=jnp.zeros((2, 2)) if velocity_xy is None else
+                                   jnp.stack([velocity_xy, velocity_xy]),
+                                   arm_heading=jnp.tile(jnp.array([1.0, 0.0]) if yaw is None else
+                                                        jnp.stack([jnp.cos(yaw), jnp.sin(yaw)]), (2, 1))),
         )
 
     def step(self, ps: PerturbState, key, torque: jax.Array, height: jax.Array, handle_xy=None,
@@ -185,6 +201,21 @@ class Perturber:
                                                    maxval=c.feedback_force_n[1]), fb.magnitude)
         tracking = ~fb.interval.active
         hand_pos, hand_vel, ref_vel, ref_yaw = fb.hand_pos, fb.hand_vel, fb.ref_velocity, fb.ref_yaw
+        arm = dict(arm_pos=fb.arm_pos, arm_vel=fb.arm_vel, arm_robot_vel=fb.arm_robot_vel, arm_heading=fb.arm_heading)
+        if self.reactive and c.feedback_arm_tau_s > 0:
+            # the arm low-passes what the hand sees: the handle's position (and its rate), the
+            # trunk's velocity and heading; the intent below starts from these
+            alpha = dt / (c.feedback_arm_tau_s + dt)
+
+            def two_stages(prev, x):
+                s1 = prev[0] + alpha * (x - prev[0])
+                return jnp.stack([s1, prev[1] + alpha * (s1 - prev[1])])
+
+            pos = fb.arm_pos + alpha * (handle_xy - fb.arm_pos)
+            arm = dict(arm_pos=pos, arm_vel=(pos - fb.arm_pos) / dt, arm_robot_vel=two_stages(fb.arm_robot_vel, velocity_xy),
+                       arm_heading=two_stages(fb.arm_heading, jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])))
+            handle_xy, velocity_xy = pos, arm["arm_robot_vel"][1]
+            yaw = jnp.arctan2(arm["arm_heading"][1, 1], arm["arm_heading"][1, 0])
         if self.reactive:
             # the hand starts at the handle with the robot's velocity plus the intent's change, in
             # the heading frame at onset, and then moves on at that velocity
@@ -199,7 +230,7 @@ class Perturber:
         feedback = FeedbackState(fiv, intent=intent.astype(jnp.int32), magnitude=magn,
                                  ref_torque=jnp.where(tracking, torque, fb.ref_torque),
                                  ref_height=jnp.where(tracking, height, fb.ref_height),
-                                 hand_pos=hand_pos, hand_vel=hand_vel, ref_velocity=ref_vel, ref_yaw=ref_yaw)
+                                 hand_pos=hand_pos, hand_vel=hand_vel, ref_velocity=ref_vel, ref_yaw=ref_yaw, **arm)
         return PerturbState(gait=gait, push=push, feedback=feedback)
 
     # ------------------------------------------------------------------ forces of the current state
@@ -218,6 +249,8 @@ class Perturber:
             fb = ps.feedback
             if self.reactive:
                 c = self.cfg
+                if c.feedback_arm_tau_s > 0:  # the arm goes along with the handle's sway
+                    handle_xy, handle_vel_xy = fb.arm_pos, fb.arm_vel
                 fxy = c.feedback_stiffness * (fb.hand_pos - handle_xy) + c.feedback_damping * (fb.hand_vel - handle_vel_xy)
                 n = jnp.linalg.norm(fxy)
                 cap_n = c.feedback_force_n[1] if cap is None else cap

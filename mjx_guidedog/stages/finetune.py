@@ -27,7 +27,7 @@ import jax
 from .. import distributed, follow_eval
 from ..agents.redq import REDQConfig
 from ..controllers import ClassifierHook, PolicyController
-from ..env import FINETUNE_REWARD, EnvConfig, EpisodeConfig, ObsConfig, PerturbConfig, RandomizationConfig
+from ..env import FINETUNE_PERTURB, FINETUNE_REWARD, EnvConfig, EpisodeConfig, ObsConfig, RandomizationConfig
 from ..errors import GuidedogInputError
 from . import backend_is_accelerator, pretrained
 from .offpolicy import LoopConfig, OffPolicyTrainer, policy_meta, train
@@ -56,7 +56,7 @@ class FinetuneConfig:
 
 def finetune_env(dr: bool = True) -> EnvConfig:
     return EnvConfig(reward=FINETUNE_REWARD, episode=EpisodeConfig(max_steps=600),
-                     perturb=PerturbConfig(mode="feedback+random", feedback_model="reactive"),
+                     perturb=FINETUNE_PERTURB,
                      dr=RandomizationConfig(enabled=dr), obs=ObsConfig(classifier_input=True))
 
 

@@ -43,7 +43,7 @@ from ..agents import normalizer as nz
 from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
 from ..controllers import ClassifierHook, PolicyController, ResidualController, compose, residual_observation
-from ..env import BatchedEnv, EnvConfig, EpisodeConfig, GuideDogEnv, PerturbConfig, RandomizationConfig, RewardConfig
+from ..env import FINETUNE_PERTURB, BatchedEnv, EnvConfig, EpisodeConfig, GuideDogEnv, RandomizationConfig, RewardConfig
 from ..env.guidedog import BASE_OBS_DIM, COMMAND_DIM
 from ..errors import GuidedogInputError
 from ..evaluation import eval_env_config, summarize
@@ -90,7 +90,7 @@ RESIDUAL_REWARD = RewardConfig(w_pose=0.45, w_joint_vel=0.04, w_end_effector=0.2
 
 def residual_env(dr: bool = True) -> EnvConfig:
     return EnvConfig(reward=RESIDUAL_REWARD, episode=EpisodeConfig(max_steps=600),
-                     perturb=PerturbConfig(mode="feedback+random", feedback_model="reactive"),
+                     perturb=FINETUNE_PERTURB,
                      dr=RandomizationConfig(enabled=dr))
 
 
