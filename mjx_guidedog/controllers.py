@@ -22,6 +22,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from . import quat as Q
 from .agents import classifier as clf
 from .agents import networks as nets
 from .agents import normalizer as nz
@@ -37,6 +38,16 @@ def base_forward(actor_params, obs_norm):
     w, b = layers[-1]
     out = h @ w + b
     return jnp.tanh(out[..., : out.shape[-1] // 2]), h
+
+
+def handle_force_heading(state):
+    """(..., 2) the force at the harness handle over the last control step in the trunk's heading
+    frame (forward, left; N): what a load cell in the handle would read (an extra sensor: the A1
+    has none)."""
+    f = state.info["env"].handle_force
+    yaw = Q.yaw(state.pipeline_state.qpos[..., 3:7])
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([c * f[..., 0] + s * f[..., 1], -s * f[..., 0] + c * f[..., 1]], -1)
 
 
 def residual_observation(base_actor, base_norm, obs, prob):

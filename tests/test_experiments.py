@@ -206,9 +206,10 @@ def test_paper_tables_run_overrides(tmp_path):
 
 def test_feedback_tolerance_tiny(tmp_path):
     """The force cap reaches the handle: the walking policy does not follow, so with a 5 N cap the
-    person feels at most 5 N, with 30 N more than that."""
+    person feels at most 5 N, with 30 N more than that; with --no-intent (the hand walks on at the
+    onset pace) the same episodes give less force than with the intents (under the arm filter)."""
     out = tmp_path / "ft"
-    r = _script("feedback_tolerance.py", "--tiny", "--out-dir", out)
+    r = _script("feedback_tolerance.py", "--tiny", "--no-intent", "--out-dir", out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     blob = json.loads((out / "feedback_tolerance.json").read_text())
     res = blob["results"]["walking_h100"]
@@ -216,8 +217,9 @@ def test_feedback_tolerance_tiny(tmp_path):
     assert lo["episodes_with_feedback"] > 0 and hi["episodes_with_feedback"] > 0
     assert lo["force"]["mean"] <= 5.0 + 1e-3 < hi["force"]["mean"]
     assert sum(lo["fall_causes"].values()) == round(lo["fell_rate"] * lo["episodes"])
+    assert blob["arm_tau_s"] == 0.5 and blob["results"]["walking_h100 (no intent)"]["30.0"]["force"]["mean"] < hi["force"]["mean"]
     md = (out / "feedback_tolerance.md").read_text()
-    assert "Command: `python experiments/feedback_tolerance.py --tiny" in md and len(_rows(md)) == 3
+    assert "Command: `python experiments/feedback_tolerance.py --tiny" in md and len(_rows(md)) == 5
     assert _png_ok(out / "feedback_tolerance.png")
     r = _script("feedback_tolerance.py", "--caps", "0", "--policy", "x=nope.msgpack")
     assert r.returncode != 0 and "--caps" in r.stderr
@@ -261,6 +263,51 @@ def test_command_oracle_tiny(tmp_path):
     for bad in (["--rates", "1.1", "1.2"], ["--yaw-rates", "0.1", "0.4"], ["--gains", "0"]):
         r = _script("command_oracle.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
+
+
+def test_intent_probe_tiny(tmp_path):
+    """One row per candidate input; "none" samples are exactly steps 10-29 of every episode (no
+    episode falls before the onset in the tiny run); bad flags are refused before anything is
+    written."""
+    out = tmp_path / "ip"
+    r = _script("intent_probe.py", "--tiny", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((out / "intent_probe.json").read_text())
+    assert res["class_counts"][0] == res["episodes"] * 20 and sum(res["class_counts"][1:]) > 0
+    assert set(res["results"]) == {"residual input", "observation", "obs + gyro", "sensor window", "window + gyro",
+                                   "handle force", "residual + force"}
+    dims = {k: v["dim"] for k, v in res["results"].items()}
+    assert dims["obs + gyro"] == dims["observation"] + 3 and dims["window + gyro"] == dims["sensor window"] + 3 * 16
+    md = (out / "intent_probe.md").read_text()
+    assert dims["handle force"] == 2 and dims["residual + force"] == dims["residual input"] + 2
+    assert "Command: `python experiments/intent_probe.py --tiny" in md and len(_rows(md)) == 8
+    assert _png_ok(out / "intent_probe.png")
+    for bad in (["--episodes", "3"], ["--window", "0"], ["--policy", str(tmp_path / "none.msgpack")]):
+        r = _script("intent_probe.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
+        assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
+
+
+def test_intent_probe_fits_a_separable_problem():
+    """The probe is a real classifier: 5 Gaussian blobs far apart are told apart on fresh samples,
+    and the score's confusion matrix and per-class recall agree with a hand count."""
+    import numpy as np
+    import jax
+
+    sys.path.insert(0, str(EXP))
+    try:
+        import intent_probe as ip
+    finally:
+        sys.path.remove(str(EXP))
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(5, 6)) * 6
+    y_tr, y_te = rng.integers(0, 5, 500), rng.integers(0, 5, 200)
+    x_tr = centres[y_tr] + rng.normal(size=(500, 6))
+    x_te = centres[y_te] + rng.normal(size=(200, 6))
+    pred = ip.fit_probe(x_tr.astype(np.float32), y_tr, x_te.astype(np.float32), 300, jax.random.PRNGKey(0))
+    assert (pred == y_te).mean() > 0.97
+    s = ip.score(np.array([0, 1, 1, 2]), np.array([0, 1, 2, 2]), np.array([-1, 3, 10, 40]), 1 / 30)
+    assert s["confusion"][2] == [0, 1, 1, 0, 0] and s["per_class"][:3] == [1.0, 1.0, 0.5]
+    assert s["feedback_accuracy"] == 2 / 3 and [s["accuracy_by_time"][i] for i in (0, 1, 3)] == [1.0, 0.0, 1.0]
 
 
 def test_classifier_scaling_table_and_plot(tmp_path):

@@ -112,6 +112,24 @@ def test_gated_composition():
     np.testing.assert_allclose(compose(a_base, cmd, jnp.array([1.0]), 0.3, True)[:, :12], a_base + 0.3)
 
 
+def test_handle_force_in_the_heading_frame():
+    """A world force along +y on a robot heading +90 deg reads straight ahead; heading 180 deg,
+    a world +x force reads as a pull back; the vertical part is dropped."""
+    from types import SimpleNamespace
+
+    from mjx_guidedog import quat as Q
+    from mjx_guidedog.controllers import handle_force_heading
+
+    def state(yaw, f):
+        qpos = jnp.concatenate([jnp.zeros(3), Q.from_yaw(jnp.asarray(yaw)), jnp.zeros(12)])
+        return SimpleNamespace(info={"env": SimpleNamespace(handle_force=jnp.asarray(f))},
+                               pipeline_state=SimpleNamespace(qpos=qpos))
+
+    np.testing.assert_allclose(handle_force_heading(state(np.pi / 2, [0.0, 10.0, 3.0])), [10.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(handle_force_heading(state(np.pi, [4.0, 0.0, 0.0])), [-4.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(handle_force_heading(state(0.0, [1.0, 2.0, 0.0])), [1.0, 2.0], atol=1e-6)
+
+
 def test_residual_commands_the_reference(base_policy):
     """env.episode.reference_command: the residual's action has 12 + 2 entries and its
     exploration really moves the envs' clip rate and yaw rate inside the configured ranges (the
