@@ -1,7 +1,7 @@
 """How much feedback force does a pre-trained policy stand? Falls and handle force vs the force cap.
 
     python experiments/feedback_tolerance.py --policy LABEL=PATH [--policy ...] [--caps 5 10 15 20 30]
-        [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
+        [--arm-tau S] [--no-intent] [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
 
 The residual stage trains under the reactive feedback model (mjx_guidedog/env/perturbations.py): from
 the onset the person's hand moves at the robot's velocity plus the intent's change (slow down 0.4
@@ -13,6 +13,12 @@ with the cap set to each `--caps` value and reports, per policy and cap: the fra
 that end early (and why: the env's fail/* flags), the mean handle force during the feedback and the
 fraction that moved the commanded way. Why: a residual policy can only learn to follow in a regime
 where the base policy it corrects stays up long enough to be corrected; this says where that is.
+
+--arm-tau S sets the person's arm filter (perturb.feedback_arm_tau_s; default: the residual preset's,
+0.5 s; 0 = the unfiltered model, where the hand fights the handle's within-stride sway).
+--no-intent adds, per policy, the same episodes with the intent's velocity change set to zero (the
+person walks on at the pace they had at the onset): the force and falls that come from the robot's
+own motion, not from the feedback. A follower can only remove the difference.
 
 The cap is a traced argument (a shallow copy of the env whose perturber's config holds it), so each
 policy architecture compiles once for all caps; every cap sees the same episodes (same key).
@@ -43,8 +49,10 @@ WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack
 TINY = {"caps": [5.0, 30.0], "episodes": 4, "steps": 60, "out_dir": pt.HERE / "results" / "feedback_tolerance_tiny"}
 
 
-def make_point_fn(episodes: int, steps: int):
-    """jitted (policy, key, cap) -> per-episode follow arrays, one compile per network shape."""
+def make_point_fn(episodes: int, steps: int, arm_tau: float | None = None, no_intent: bool = False):
+    """jitted (policy, key, cap) -> per-episode follow arrays, one compile per network shape.
+    arm_tau: perturb.feedback_arm_tau_s (None: the residual preset's); no_intent: the intents'
+    velocity changes set to 0."""
     import jax
 
     from mjx_guidedog import follow_eval
@@ -52,7 +60,12 @@ def make_point_fn(episodes: int, steps: int):
     from mjx_guidedog.env import GuideDogEnv
     from mjx_guidedog.stages.residual import residual_env
 
-    env = GuideDogEnv(follow_eval.follow_env_config(residual_env(dr=False), steps), num_envs=episodes)
+    cfg = residual_env(dr=False)
+    pert_kw = {} if arm_tau is None else {"feedback_arm_tau_s": arm_tau}
+    if no_intent:
+        pert_kw.update(feedback_slow_mps=0.0, feedback_fast_mps=0.0, feedback_turn_mps=0.0)
+    cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, **pert_kw))
+    env = GuideDogEnv(follow_eval.follow_env_config(cfg, steps), num_envs=episodes)
 
     def run(policy, key, cap):
         # the perturber reads feedback_force_n[1] as the reactive force cap (N); nothing shared is mutated
@@ -72,6 +85,9 @@ def parse_args(argv=None):
     p.add_argument("--tiny", action="store_true", help="CPU-sized CI version")
     p.add_argument("--policy", dest="policies", action="append", default=[], metavar="LABEL=PATH")
     p.add_argument("--caps", type=float, nargs="+", default=None, help="force caps (N)")
+    p.add_argument("--arm-tau", type=float, default=None,
+                   help="perturb.feedback_arm_tau_s (s; default: the residual preset's; 0 = unfiltered)")
+    p.add_argument("--no-intent", action="store_true", help="also each policy with no intended velocity change")
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
     p.add_argument("--seed", type=int, default=0)
@@ -85,6 +101,8 @@ def parse_args(argv=None):
         p.error("--episodes must be >= 1 and --steps >= 40 (the feedback begins after 1 s = 30 steps)")
     if min(a.caps) <= 0:
         p.error("--caps must be > 0 N")
+    if a.arm_tau is not None and a.arm_tau < 0:
+        p.error("--arm-tau must be >= 0 s")
     pols = {}
     for item in a.policies:
         label, sep, path = item.partition("=")
@@ -144,19 +162,25 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     fns, results = {}, {}
-    bar = Progress(len(a.policy_paths) * len(a.caps), unit="points", desc="feedback tolerance")
+    modes = (False, True) if a.no_intent else (False,)
+    bar = Progress(len(a.policy_paths) * len(a.caps) * len(modes), unit="points", desc="feedback tolerance")
     for label, path in a.policy_paths.items():
         pol = policy_lib.load(path)
-        shape = (pol.hidden, pol.obs_dim)
-        if shape not in fns:
-            fns[shape] = make_point_fn(a.episodes, a.steps)
         bare = pol.replace(meta_json="", source="", env_config=None)  # static fields out of the cache key
-        results[label] = {}
-        for cap in a.caps:
-            per = jax.device_get(fns[shape](bare, jax.random.PRNGKey(a.seed), jnp.float32(cap)))
-            results[label][str(cap)] = follow_eval.finite(follow_eval.follow_summary(per, a.steps))
-            bar.update(1, label=label, cap=cap)
+        for no_intent in modes:
+            key = (pol.hidden, pol.obs_dim, no_intent)
+            if key not in fns:
+                fns[key] = make_point_fn(a.episodes, a.steps, a.arm_tau, no_intent)
+            row = f"{label} (no intent)" if no_intent else label
+            results[row] = {}
+            for cap in a.caps:
+                per = jax.device_get(fns[key](bare, jax.random.PRNGKey(a.seed), jnp.float32(cap)))
+                results[row][str(cap)] = follow_eval.finite(follow_eval.follow_summary(per, a.steps))
+                bar.update(1, label=row, cap=cap)
     bar.close()
+    from mjx_guidedog.stages.residual import residual_env
+
+    arm_tau = residual_env().perturb.feedback_arm_tau_s if a.arm_tau is None else a.arm_tau
     wall = time.time() - t0
     a.out_dir.mkdir(parents=True, exist_ok=True)
     plot(results, a.caps, a.out_dir / "feedback_tolerance.png")
@@ -164,7 +188,8 @@ def main(argv=None) -> int:
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"{a.episodes} episodes per point of {a.steps} control steps ({a.steps * 0.033:.1f} s): 1 s walking, "
              "then up to 4 s of one reactive feedback intent (follow_eval.follow_env_config), the handle force "
-             "capped at the cap; DR off, "
+             f"capped at the cap; the person's arm filter {arm_tau:g} s (perturb.feedback_arm_tau_s; 0 = unfiltered); "
+             "rows marked (no intent): the same episodes with no intended velocity change; DR off, "
              f"deterministic policy, the same episodes (seed {a.seed}) for every policy and cap "
              "(experiments/feedback_tolerance.py, mjx_guidedog/follow_eval.py).", "",
              "| policy | cap (N) | ended early | of which ground contact | mean handle force (N) | moved the commanded way |",
@@ -179,7 +204,8 @@ def main(argv=None) -> int:
     (a.out_dir / "feedback_tolerance.md").write_text("\n".join(lines))
     (a.out_dir / "feedback_tolerance.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "episodes": a.episodes,
-         "steps": a.steps, "seed": a.seed, "caps": a.caps, "policies": {k: str(v) for k, v in a.policy_paths.items()},
+         "steps": a.steps, "seed": a.seed, "caps": a.caps, "arm_tau_s": arm_tau, "no_intent": a.no_intent,
+         "policies": {k: str(v) for k, v in a.policy_paths.items()},
          "results": results}, indent=2))
     print(f"wrote {a.out_dir / 'feedback_tolerance.md'} ({wall:.0f} s)")
     return 0
