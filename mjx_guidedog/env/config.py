@@ -177,18 +177,20 @@ class PerturbConfig:
     feedback_fast_mps: float = 0.3
     feedback_turn_mps: float = 0.3
     # The person's arm (reactive model): > 0 = the spring-damper acts on the handle's motion
-    # low-passed with this time constant (s), and the hand's velocity and heading at onset are the
-    # low-passed ones. A walking robot's handle sways within each stride (the trunk's yaw and roll
-    # wobble, 0.30 m behind its origin); a compliant arm goes along with that sway instead of
-    # resisting it at feedback_damping N s/m. With 0 (the unfiltered model) the sway and the
-    # stride-phase velocity at onset give ~19 N mean at the handle with no intent at all, as much
-    # as with one (experiments/intent_probe.py's page). 0 = off, exactly the unfiltered model.
+    # low-passed with this time constant (s), and the hand sets off at the robot's walking velocity
+    # and heading low-passed twice over it. A walking robot's handle sways within each stride (the
+    # trunk's yaw and roll wobble, 0.30 m behind its origin); a compliant arm goes along with that
+    # sway instead of resisting it at feedback_damping N s/m. With 0 (the unfiltered model) the
+    # sway and the stride-phase velocity at onset give 19.0 N mean at the handle with no intent at
+    # all against 19.3 N with one, on the walking H100 policy at a 30 N cap; with 0.5 s, 6.0 vs
+    # 10.4 N (experiments/results/feedback_tolerance/{unfiltered/,}). 0 = off, exactly unfiltered.
     feedback_arm_tau_s: float = 0.0
     # Force-cap curriculum (reactive model): the cap grows linearly from feedback_cap_start_n to
     # feedback_force_n[1] N over feedback_cap_env_steps env steps in all (0 = off: the full cap from
-    # the start). Why: a pre-trained walker falls within 4 s in 12% of episodes at a 5 N cap but 60%
-    # at 10 N and 86% at 30 N (experiments/results/feedback_tolerance/), so a fine-tuning stage that
-    # starts at 30 N mostly sees falls before it sees anything to follow. Off in evaluation.
+    # the start). Why: a pre-trained walker falls within 4 s in 37% of episodes at a 5 N cap but
+    # ~80% at 10 N and above (the 0.5 s arm; experiments/results/feedback_tolerance/), so a
+    # fine-tuning stage that starts at 30 N mostly sees falls before it sees anything to follow.
+    # Off in evaluation.
     feedback_cap_start_n: float = 5.0
     feedback_cap_env_steps: int = 0
 
