@@ -50,9 +50,9 @@ TINY = {"caps": [5.0, 30.0], "episodes": 4, "steps": 60, "out_dir": pt.HERE / "r
 
 
 def make_point_fn(episodes: int, steps: int, arm_tau: float | None = None, no_intent: bool = False):
-    """jitted (policy, key, cap) -> per-episode follow arrays, one compile per network shape.
-    arm_tau: perturb.feedback_arm_tau_s (None: the residual preset's); no_intent: the intents'
-    velocity changes set to 0."""
+    """jitted (policy, key, cap) -> per-episode follow arrays, compiled once per network shape
+    (main makes one per shape and intent mode). arm_tau: perturb.feedback_arm_tau_s (None: the
+    residual preset's); no_intent: the intents' velocity changes set to 0."""
     import jax
 
     from mjx_guidedog import follow_eval
@@ -159,6 +159,7 @@ def main(argv=None) -> int:
 
     from mjx_guidedog import follow_eval, policy as policy_lib
     from mjx_guidedog.progress import Progress
+    from mjx_guidedog.stages.residual import residual_env
 
     machine, device = pt.machine_description(), pt.jax_description()
     fns, results = {}, {}
@@ -178,8 +179,6 @@ def main(argv=None) -> int:
                 results[row][str(cap)] = follow_eval.finite(follow_eval.follow_summary(per, a.steps))
                 bar.update(1, label=row, cap=cap)
     bar.close()
-    from mjx_guidedog.stages.residual import residual_env
-
     arm_tau = residual_env().perturb.feedback_arm_tau_s if a.arm_tau is None else a.arm_tau
     wall = time.time() - t0
     a.out_dir.mkdir(parents=True, exist_ok=True)
