@@ -44,10 +44,7 @@ def handle_force_heading(state):
     """(..., 2) the force at the harness handle over the last control step in the trunk's heading
     frame (forward, left; N): what a load cell in the handle would read (an extra sensor: the A1
     has none)."""
-    f = state.info["env"].handle_force
-    yaw = Q.yaw(state.pipeline_state.qpos[..., 3:7])
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c * f[..., 0] + s * f[..., 1], -s * f[..., 0] + c * f[..., 1]], -1)
+    return Q.rotate_xy(-Q.yaw(state.pipeline_state.qpos[..., 3:7]), state.info["env"].handle_force[..., :2])
 
 
 def residual_observation(base_actor, base_norm, obs, prob):

@@ -159,6 +159,12 @@ def yaw(q):
     return jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+def rotate_xy(angle, v):
+    """(..., 2) horizontal vectors v turned by `angle` (rad) about z; angle broadcasts."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
 def from_yaw(angle):
     """Rotation by `angle` (rad) about the world z axis."""
     half = 0.5 * jnp.asarray(angle)

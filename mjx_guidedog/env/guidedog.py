@@ -95,11 +95,6 @@ def _strong(tree):
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
 
 
-def _rz2(yaw, v):
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
-
-
 class GuideDogEnv(Env):
     """One env; vmap it (or use BatchedEnv). Static configuration is held on the instance."""
 
@@ -210,10 +205,10 @@ class GuideDogEnv(Env):
             half = 0.5 * theta
             chord = jnp.sinc(half / jnp.pi)  # sin(half) / half, 1 at 0
             progress = jnp.asarray(self.clip_mean_vel, jnp.float32) * (t_clip - a.clip_t)[..., None]
-            d = _rz2(half, progress * chord[..., None]) + _rz2(theta, d - progress)
+            d = Q.rotate_xy(half, progress * chord[..., None]) + Q.rotate_xy(theta, d - progress)
             heading = heading + theta
             spin = spin.at[..., 2].set(ex.ref_yaw_rate)
-        xy = a.robot_xy + _rz2(a.dyaw, d)
+        xy = a.robot_xy + Q.rotate_xy(a.dyaw, d)
         turn = Q.from_yaw(heading)
         return motion.RefFrame(
             root_pos=jnp.concatenate([xy, f.root_pos[..., 2:]], -1),
@@ -349,6 +344,7 @@ class GuideDogEnv(Env):
             qpos, qvel = jnp.where(use, q_ref, qpos), jnp.where(use, v_ref, qvel)
             data = data.replace(qpos=qpos, qvel=qvel)
         q = qpos[self.qadr]
+        yaw0 = Q.yaw(qpos[3:7])
         sens = self.sensor(qpos, qvel)
         default = jnp.asarray(robot.DEFAULT_POSE, jnp.float32)
         torque = jnp.asarray(self.init_torque)
@@ -369,9 +365,8 @@ class GuideDogEnv(Env):
             torque_last=torque,
             handle_force=jnp.zeros(3),
             # the person sets off at the clip's pace (its mean velocity at this rate, in the heading)
-            perturb=self.perturber.init(k_pert, torque, qpos[2], self._handle(qpos)[:2], Q.yaw(qpos[3:7]),
-                                        perturbations.heading_to_world(jnp.append(jnp.asarray(self.clip_mean_vel) * rate, 0.0),
-                                                                       Q.yaw(qpos[3:7]))[:2]),
+            perturb=self.perturber.init(k_pert, torque, qpos[2], self._handle(qpos)[:2], yaw0,
+                                        Q.rotate_xy(yaw0, jnp.asarray(self.clip_mean_vel) * rate)),
             dr=dr,
             ep_return=jnp.asarray(0.0),
             classifier=jnp.asarray(0.0),

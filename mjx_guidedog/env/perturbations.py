@@ -28,6 +28,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from .. import quat as Q
 from .config import PerturbConfig
 
 PULL_BACK, PUSH_FORWARD, TWIST_LEFT, TWIST_RIGHT = 0, 1, 2, 3
@@ -114,14 +115,8 @@ def wrench_at_point(force: jax.Array, point: jax.Array, com: jax.Array) -> jax.A
     return jnp.concatenate([force, jnp.cross(point - com, force)])
 
 
-def _rot2(v, yaw):
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1]])
-
-
 def heading_to_world(v: jax.Array, yaw: jax.Array) -> jax.Array:
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+    return jnp.append(Q.rotate_xy(yaw, v[:2]), v[2])
 
 
 class Perturber:
@@ -222,7 +217,7 @@ class Perturber:
             c_ = self.cfg
             dv = jnp.stack([jnp.array([-c_.feedback_slow_mps, 0.0]), jnp.array([c_.feedback_fast_mps, 0.0]),
                             jnp.array([0.0, c_.feedback_turn_mps]), jnp.array([0.0, -c_.feedback_turn_mps])])[intent]
-            cmd = velocity_xy + _rot2(dv, yaw)
+            cmd = velocity_xy + Q.rotate_xy(yaw, dv)
             ref_vel = jnp.where(tracking, velocity_xy, ref_vel)
             ref_yaw = jnp.where(tracking, yaw, ref_yaw)
             hand_vel = jnp.where(fstart, cmd, hand_vel)
