@@ -88,8 +88,8 @@ def parse_args(argv=None):
 
 def collect(env, pol, episodes: int, steps: int, window: int, key):
     """Roll the base policy out; per step (steps, episodes, ...): every candidate input, the label
-    (0 none, 1 + intent while the feedback acts, -1 unusable: fallen, or feedback but not active)
-    and the steps since the onset."""
+    (1 + intent while the feedback acts, else 0 none from step SKIP_STEPS on; -1 unusable: the
+    first SKIP_STEPS steps, or the episode has ended) and the steps since the onset."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -113,7 +113,7 @@ def collect(env, pol, episodes: int, steps: int, window: int, key):
             gyro = state.pipeline_state.qvel[:, 3:6]  # free joint: body-frame angular velocity (rad/s)
             fb = state.info["env"].perturb.feedback
             label = jnp.where(fb.interval.active, 1 + fb.intent, jnp.where(t >= SKIP_STEPS, 0, -1))
-            label = jnp.where(alive & ((label == 0) | fb.interval.active | (t >= SKIP_STEPS)), label, -1)
+            label = jnp.where(alive, label, -1)
             out = dict(resid=jnp.concatenate([a_base, feat], -1), obs=obs, gyro=gyro, ring=ring, label=label,
                        force=handle_force_heading(state),
                        since=jnp.where(fb.interval.active, fb.interval.elapsed, -1))
@@ -266,8 +266,8 @@ def main(argv=None) -> int:
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{pt.repo_path(a.policy)}` alone (deterministic) through {a.episodes} follow-evaluation episodes "
              f"of {a.steps} control steps (1 s walking, then up to 4 s of one reactive feedback intent; the residual "
-             f"preset's forces, the person's arm filter {cfg.perturb.feedback_arm_tau_s:g} s (0 = unfiltered), DR off, seed {a.seed}). Samples: every step of a standing episode, labelled none "
-             f"(before the onset, after step {SKIP_STEPS}) or by the intent while it acts; "
+             f"preset's forces, the person's arm filter {cfg.perturb.feedback_arm_tau_s:g} s (0 = unfiltered), DR off, seed {a.seed}). Samples: every step of a standing episode, labelled by the intent while it "
+             f"acts, else none (from step {SKIP_STEPS} on: before the onset and after the feedback ends); "
              + ", ".join(f"{c} {n}" for c, n in zip(CLASSES, counts)) + f". Sensor window: {a.window} steps. "
              f"MLP probe (128 hidden, class-balanced, {a.probe_steps} Adam steps) on 75% of the episodes, scored on "
              "the other 25% (experiments/intent_probe.py).", "",
