@@ -8,7 +8,8 @@ A controller has
 Three kinds (PAPER Fig. 5 and the fine-tuning variants), and an oracle:
     PolicyController     a policy bundle (pre-trained: 160-D obs; fine-tuned: + classifier slot)
     ResidualController   a frozen base policy + a residual actor that corrects its action from
-                         (base action, base features, classifier output), gated by P(human)
+                         (base action, base features, classifier output[, sensor window]),
+                         gated by P(human)
     IntentCommandController  a policy + the reference command the feedback intent asks for, read
                          from the env's privileged perturbation state (env.episode.reference_command):
                          what commanding the base's reference alone could do for following
@@ -47,10 +48,23 @@ def handle_force_heading(state):
     return Q.rotate_xy(-Q.yaw(state.pipeline_state.qpos[..., 3:7]), state.info["env"].handle_force[..., :2])
 
 
-def residual_observation(base_actor, base_norm, obs, prob):
-    """[base action (12), base features (H), P(human) (1)] for raw base observations."""
+def residual_observation(base_actor, base_norm, obs, prob, window=None):
+    """[base action (12), base features (H), P(human) (1)] for raw base observations, and with
+    `window` (..., K, F) the last K control steps of the classifier's sensor features flattened
+    after them (the residual stage's obs_window: which way the person pulls is in the recent
+    torques and joint velocities more than in the base's features; experiments/intent_probe.py)."""
     a_base, feat = base_forward(base_actor, nz.normalize(base_norm, obs[..., : base_norm.mean.shape[-1]]))
-    return jnp.concatenate([a_base, feat, prob[..., None]], -1), a_base
+    parts = [a_base, feat, prob[..., None]]
+    if window is not None:
+        parts.append(window.reshape(window.shape[:-2] + (-1,)))
+    return jnp.concatenate(parts, -1), a_base
+
+
+def push_window(ring, feat, done):
+    """ring (..., K, F) of the last K steps' features, oldest first, with this step's feat (..., F)
+    appended; the ring of an env whose episode just ended (done, auto-reset) starts again at zero."""
+    ring = jnp.concatenate([ring[..., 1:, :], feat[..., None, :]], -2)
+    return jnp.where((done > 0)[..., None, None], 0.0, ring)
 
 
 def compose(a_base, delta, prob, scale: float, gate: bool):
@@ -104,28 +118,40 @@ class PolicyController:
 
 
 class ResidualController:
-    """base policy (frozen) + residual actor (deterministic tanh(mean)) + classifier."""
+    """base policy (frozen) + residual actor (deterministic tanh(mean)) + classifier. With
+    obs_window K > 0 the residual also reads the last K steps of the classifier's features, kept
+    in the carry: (classifier carry, (E, K, F) ring)."""
 
     def __init__(self, env, base_actor, base_norm, residual_actor_net, residual_params, residual_norm,
-                 classifier: ClassifierHook, scale: float, gate: bool = True, use_residual: bool = True):
+                 classifier: ClassifierHook, scale: float, gate: bool = True, use_residual: bool = True,
+                 obs_window: int = 0):
         self.env = env
         self.base_actor, self.base_norm = base_actor, base_norm
         self.net, self.params, self.norm = residual_actor_net, residual_params, residual_norm
         self.classifier, self.scale, self.gate, self.use_residual = classifier, scale, gate, use_residual
+        self.obs_window = int(obs_window)
 
     def init(self, num_envs):
-        return self.classifier.init(num_envs)
+        ring = None
+        if self.obs_window:
+            dim = sum(clf.FEATURE_DIMS[f] for f in self.classifier.features)
+            ring = jnp.zeros((num_envs, self.obs_window, dim))
+        return self.classifier.init(num_envs), ring
 
     def act(self, carry, state, key):
         prob = state.info["env"].classifier
-        res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob)
+        res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob, carry[1])
         if not self.use_residual:
             return a_base
         delta = nets.deterministic_action(self.net, self.params, nz.normalize(self.norm, res_obs))
         return compose(a_base, delta, prob, self.scale, self.gate)
 
     def observe(self, carry, state):
-        return self.classifier.observe(self.env, carry, state)
+        cls_carry, ring = carry
+        if ring is not None:
+            ring = push_window(ring, clf.step_features(self.env, state, self.classifier.features), state.done)
+        cls_carry, state = self.classifier.observe(self.env, cls_carry, state)
+        return (cls_carry, ring), state
 
 
 class IntentCommandController(PolicyController):

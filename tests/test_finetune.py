@@ -154,6 +154,57 @@ def test_residual_commands_the_reference(base_policy):
     assert 0.6 <= float(metrics["reference_rate"]) <= 1.2
 
 
+def test_push_window_shifts_and_restarts_at_an_episode_end():
+    from mjx_guidedog.controllers import push_window
+
+    ring = jnp.arange(2 * 3 * 2, dtype=jnp.float32).reshape(2, 3, 2)  # 2 envs, 3 steps, 2 features
+    out = push_window(ring, jnp.array([[100.0, 101.0], [200.0, 201.0]]), jnp.array([0, 1]))
+    np.testing.assert_array_equal(out[0], [[2, 3], [4, 5], [100, 101]])  # oldest dropped, newest last
+    np.testing.assert_array_equal(out[1], np.zeros((3, 2)))  # a new episode starts with a blank window
+
+
+def test_residual_reads_a_sensor_window(base_policy):
+    """obs_window K: the residual's observation ends with the last K steps of the classifier's
+    features, oldest first: in the stored transitions each step's window is the previous one
+    shifted by one with this step's joint torques last, the next observation's window is the
+    following step's, and a controller rebuilt for evaluation keeps the same window in its carry."""
+    from mjx_guidedog import follow_eval
+    from mjx_guidedog.env import GuideDogEnv
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog.stages import pretrained, residual
+
+    K = 4
+    cfg = dataclasses.replace(residual.PRESETS["smoke"], init=str(base_policy), obs_window=K)
+    trainer = residual.ResidualTrainer(cfg, pretrained.load(base_policy), None)
+    F = trainer.feat_dim
+    assert trainer.res_obs_dim == 12 + 32 + 1 + K * F
+    ts = trainer.init(jax.random.PRNGKey(0))
+    ts, _ = trainer.collect_random(ts)
+    S, E = trainer.loop.steps_per_iter, trainer.loop.num_envs
+    d = jax.tree_util.tree_map(np.asarray, ts.buffer.data)
+    win = d.obs[: E * S, -K * F:].reshape(E, S, K, F)  # env-major rows: each env's steps together
+    nxt = d.next_obs[: E * S, -K * F:].reshape(E, S, K, F)
+    np.testing.assert_array_equal(win[:, 0], 0.0)  # the first step of an episode: nothing seen yet
+    np.testing.assert_allclose(win[:, 1:, :-1], win[:, :-1, 1:])  # shifted by one step
+    np.testing.assert_allclose(nxt[:, :-1], win[:, 1:])  # next obs = the next step's obs
+    newest = win[:, 1:, -1]  # torques (N m) of the steps just taken: the settled stance, not zero
+    assert np.all(np.abs(newest).max(-1) > 1.0)
+    assert np.all(np.isfinite(d.obs[: E * S]))
+    ts, metrics = trainer.iterate(ts)
+    assert np.isfinite(float(metrics["critic_loss"]))
+    # the evaluation controller carries the same window
+    env = GuideDogEnv(trainer.env_cfg, num_envs=2)
+    ctrl = trainer.controller(ts, env)
+    carry = ctrl.init(2)
+    assert carry[1].shape == (2, K, F)
+    out = jax.device_get(follow_eval.make_follow_eval(env, ctrl, 2, 12)(jax.random.PRNGKey(1)))
+    assert np.all(np.isfinite(out["episode_return"]))
+    # a window longer than the classifier's is refused, naming the setting
+    assert "obs_window" in dataclasses.replace(cfg, obs_window=cfg.classifier_window + 1).validate()
+    with pytest.raises(GuidedogInputError, match="obs_window"):
+        residual.check_obs_window(dataclasses.replace(cfg, obs_window=9), 8)
+
+
 def test_follow_evaluation_measures_force_and_direction(base_policy):
     from mjx_guidedog import follow_eval, policy
     from mjx_guidedog.controllers import PolicyController

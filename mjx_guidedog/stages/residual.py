@@ -6,7 +6,9 @@ The pre-trained actor is FROZEN (it is a constant of the jitted step, never an o
 argument). Per control step:
     a_base, f = base actor (tanh mean, last hidden layer) of the 160-D observation
     p         = the LSTM classifier's streaming P(human force) over the joint torques
-    delta     = residual actor([a_base, f, p])                      (REDQ, tanh-Gaussian)
+    delta     = residual actor([a_base, f, p (, w)])                (REDQ, tanh-Gaussian; w: with
+                                                                     obs_window K, the last K steps of
+                                                                     the classifier's sensor features)
     action    = clip(a_base + residual_scale * p * delta, -1, 1)    (gated by p: a push, p ~ 0,
                                                                      leaves the base policy alone)
 Reward: the fine-tune terms of the paper (r_f torque, r_h torso height, weights 0.05 / 0.01 with
@@ -42,7 +44,8 @@ from ..agents import classifier as clf
 from ..agents import normalizer as nz
 from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
-from ..controllers import ClassifierHook, PolicyController, ResidualController, compose, residual_observation
+from ..controllers import (ClassifierHook, PolicyController, ResidualController, compose, push_window,
+                           residual_observation)
 from ..env import FINETUNE_PERTURB, BatchedEnv, EnvConfig, EpisodeConfig, GuideDogEnv, RandomizationConfig, RewardConfig
 from ..env.guidedog import BASE_OBS_DIM, COMMAND_DIM
 from ..errors import GuidedogInputError
@@ -66,6 +69,12 @@ class ResidualConfig:
     window_capacity: int = 16_384  # labelled windows kept (a multiple of num_envs)
     label_steps: int = 8
     follow_episodes: int = 100
+    # control steps of the classifier's sensor features (its `features`: torque, joint velocity,
+    # IMU) the residual also reads, flattened after [a_base, f, p]; 0 = the paper's input only.
+    # Which way the person pulls is clearer in the recent sensors than in the base's features
+    # (experiments/intent_probe.py: a probe names the intent in 90% of the feedback steps from a
+    # 16-step window, 78% from [a_base, f]). At most the classifier's window.
+    obs_window: int = 0
     env: EnvConfig = EnvConfig()
     redq: REDQConfig = REDQConfig()
     train: LoopConfig = LoopConfig()
@@ -81,6 +90,10 @@ class ResidualConfig:
             return "window_capacity must be a multiple of train.num_envs"
         if not 1 <= self.label_steps <= self.classifier_window:
             return "label_steps must be in [1, classifier_window]"
+        if self.obs_window < 0:
+            return "obs_window must be >= 0"
+        if not self.classifier and self.obs_window > self.classifier_window:
+            return "obs_window must be at most classifier_window (the fresh classifier's window)"
         return None
 
 
@@ -159,17 +172,18 @@ class ResidualTrainer(MeshParallel):
         self.env = GuideDogEnv(cfg.env, num_envs=l.num_envs)
         self.batched = BatchedEnv(self.env, l.num_envs)
         self.base_actor, self.base_norm = pre.actor, pre.norm
-        feat_dim = pretrained.hidden_widths(pre.actor)[-1]  # the base's feature vector: its last hidden layer
-        self.res_obs_dim = 12 + feat_dim + 1
+        self.cls_params0, meta = cls_init if cls_init else (None, {})
+        self.window = int(meta.get("window") or cfg.classifier_window)
+        self.features = tuple(meta.get("features", ("torque",)))
+        self.feat_dim = sum(clf.FEATURE_DIMS[f] for f in self.features)
+        check_obs_window(cfg, self.window)
+        base_feat = pretrained.hidden_widths(pre.actor)[-1]  # the base's feature vector: its last hidden layer
+        self.res_obs_dim = 12 + base_feat + 1 + cfg.obs_window * self.feat_dim
         # env.episode.reference_command: the residual also commands the base's reference (clip
         # rate and yaw rate, 2 more action entries gated like the correction), so speed and heading
         # changes can come from a base pre-trained over those ranges instead of a new gait
         self.act_dim = 12 + (COMMAND_DIM if cfg.env.episode.reference_command else 0)
         self.agent = REDQ(cfg.redq, self.res_obs_dim, self.act_dim, axis_name=self.axis)
-        self.cls_params0, meta = cls_init if cls_init else (None, {})
-        self.window = int(meta.get("window") or cfg.classifier_window)
-        self.features = tuple(meta.get("features", ("torque",)))
-        self.feat_dim = sum(clf.FEATURE_DIMS[f] for f in self.features)
         self.num_actor_updates = l.critic_updates_per_iter // cfg.redq.critic_updates_per_actor_update
         self.sample_reuse = l.critic_updates_per_iter * cfg.redq.batch_size / l.insert_size
         self.collect_random = self._compile(lambda ts: self._iterate(ts, random=True, learn=False))
@@ -220,7 +234,9 @@ class ResidualTrainer(MeshParallel):
         def env_step(carry, k):
             state, cls_carry, fring, lring, age = carry
             prob = state.info["env"].classifier
-            res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob)
+            K = c.obs_window
+            res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob,
+                                                   fring[:, -K:] if K else None)
             keys = self._env_keys(k)
             if random:
                 delta = self._uniform_actions(keys, self.act_dim)
@@ -232,11 +248,14 @@ class ResidualTrainer(MeshParallel):
             nxt = clf.write_classifier(env, nxt, p_next)
             done = nxt.done > 0
             p_for_next = jnp.where(done, prob, p_next)  # an ended episode's next obs: its last p
-            next_res, _ = residual_observation(self.base_actor, self.base_norm, nxt.info["last_obs"], p_for_next)
+            # the ring the next step reads (zeroed where an episode ended: the new one starts blank,
+            # as in ResidualController.observe); an ended episode's next obs keeps its last window
+            new_ring = push_window(fring, clf.step_features(env, nxt, self.features), nxt.done)
+            next_win = jnp.where(done[:, None, None], fring[:, -K:], new_ring[:, -K:]) if K else None
+            next_res, _ = residual_observation(self.base_actor, self.base_norm, nxt.info["last_obs"], p_for_next, next_win)
             failure = nxt.done * (1.0 - nxt.info["truncation"])
             tr = replay.Transition(obs=res_obs, action=delta, reward=nxt.reward, next_obs=next_res, discount=1.0 - failure)
-            feat = clf.step_features(env, nxt, self.features)
-            fring = jnp.concatenate([fring[:, 1:], feat[:, None]], 1)
+            fring = new_ring  # (a zeroed ring is never a labelled window: age restarts at 0)
             lring = jnp.concatenate([lring[:, 1:], nxt.metrics["label"][:, None]], 1)
             age = jnp.where(done, 0, age + 1)
             lab = nxt.metrics["label"]
@@ -297,7 +316,8 @@ class ResidualTrainer(MeshParallel):
         cls_params, actor, norm = distributed.local_copy((ts.cls.params, ts.agent.actor, ts.norm))
         hook = ClassifierHook(cls_params, self.window, self.features)
         return ResidualController(env, self.base_actor, self.base_norm, self.agent.actor_net, actor, norm, hook,
-                                  self.cfg.residual_scale, self.cfg.gate_by_classifier, use_residual)
+                                  self.cfg.residual_scale, self.cfg.gate_by_classifier, use_residual,
+                                  self.cfg.obs_window)
 
     def evaluate(self, ts: ResidualState, key) -> dict:
         """Imitation evaluation of base + residual under the training perturbation."""
@@ -378,7 +398,15 @@ def default_run_name(cfg) -> str:
 def check_inputs(cfg) -> None:
     pretrained.load(cfg.init)
     if cfg.classifier:
-        clf.load_classifier(cfg.classifier)
+        _, meta = clf.load_classifier(cfg.classifier)
+        check_obs_window(cfg, int(meta.get("window") or cfg.classifier_window))
+
+
+def check_obs_window(cfg, window: int) -> None:
+    """obs_window reads the newest steps of the classifier's window ring, so it cannot be longer."""
+    if cfg.obs_window > window:
+        raise GuidedogInputError(cfg.classifier or "--set obs_window",
+                                 f"obs_window {cfg.obs_window} is longer than the classifier's window of {window} steps")
 
 
 def run(cfg: ResidualConfig, run_dir: Path) -> int:
@@ -404,7 +432,8 @@ def write_follow_report(cfg: ResidualConfig, run_dir: Path, trainer: ResidualTra
     def residual_ctrl(env):
         hook = ClassifierHook(cls_params, trainer.window, trainer.features)
         return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
-                                  tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier)
+                                  tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier,
+                                  obs_window=cfg.obs_window)
 
     res = {"pretrained": follow_eval.evaluate_controller(cfg.env, lambda env: PolicyController(env, base),
                                                          cfg.follow_episodes, seed=cfg.seed),
