@@ -562,14 +562,16 @@ def force_overlap(data: dict) -> dict:
 
 # ----------------------------------------------------------------------------------- file I/O
 def save_dataset(path: str | Path, data: dict) -> None:
-    """Write the dataset (.npz, compressed) under a temporary name, then rename."""
+    """Write the dataset (.npz) under a temporary name, then rename. Not compressed: float32
+    torques barely compress (about 7%) and zlib writes ~30 MB/s, minutes for the GPU preset's
+    gigabytes of windows (np.load reads either kind)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(data[k]) for k in ARRAYS}
     arrays["header"] = np.asarray(json.dumps(data["header"], sort_keys=True))
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
+        np.savez(f, **arrays)
     tmp.replace(path)
 
 
