@@ -310,6 +310,27 @@ def test_intent_probe_fits_a_separable_problem():
     assert s["feedback_accuracy"] == 2 / 3 and [s["accuracy_by_time"][i] for i in (0, 1, 3)] == [1.0, 0.0, 1.0]
 
 
+def test_finetune_curves_from_committed_runs(tmp_path):
+    """The pre-training vs fine-tuning page from committed metrics: one row per run with its last
+    logged values (read back from metrics.jsonl), the PNG, and one-line errors (exit 2, nothing
+    written) for a folder without metrics and a --run without a label."""
+    res = EXP / "results"
+    pre, ft = res / "pretrain_gpu_h100_both_rsi", res / "finetune_cpu"
+    out = tmp_path / "fc"
+    r = _script("finetune_curves.py", "--pretrain", pre, "--run", f"reward={ft}", "--out-dir", out, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = _rows((out / "finetune_curves.md").read_text())[1:]
+    assert [row[0] for row in rows] == ["pre-training", "reward"]
+    last = [json.loads(l) for l in (ft / "metrics.jsonl").read_text().splitlines()]
+    ev = [row["eval_return"] for row in last if row.get("eval_return") is not None]
+    assert rows[1][3] == f"{int(last[-1]['env_steps']):,}" and rows[1][5].endswith(f"/ {ev[-1]:.3g}")
+    assert _png_ok(out / "finetune_curves.png")
+    r = _script("finetune_curves.py", "--pretrain", tmp_path, "--run", f"reward={ft}", "--out-dir", tmp_path / "bad")
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "metrics.jsonl" in r.stderr
+    r = _script("finetune_curves.py", "--pretrain", pre, "--run", str(ft), "--out-dir", tmp_path / "bad")
+    assert r.returncode == 2 and "LABEL=DIR" in r.stderr and not (tmp_path / "bad").exists()
+
+
 def test_classifier_scaling_table_and_plot(tmp_path):
     """The scaling page from the committed CPU classifier runs: sorted by env steps, the seen set
     shown where a run has one, a clear error for a folder without results."""
