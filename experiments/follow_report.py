@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 from mjx_guidedog import config as config_lib
-from mjx_guidedog.stages import pretrained, residual
+from mjx_guidedog.stages import residual
 
 
 def main():
@@ -20,8 +20,7 @@ def main():
     p.add_argument("run_dir", type=Path)
     run_dir = p.parse_args().run_dir
     cfg = config_lib.from_dict(residual.ResidualConfig, json.loads((run_dir / "config.json").read_text()))
-    trainer = residual.ResidualTrainer(cfg, pretrained.load(cfg.init), None)
-    residual.write_follow_report(cfg, run_dir, trainer)
+    residual.write_follow_report(cfg, run_dir)
     print(f"wrote {run_dir / 'follow_eval.json'}")
 
 

@@ -56,8 +56,17 @@ def main(argv=None) -> int:
     reached = ", ".join(f"{n}: {res[n]['follow'].get('episodes_with_feedback', '?')}" for n in names)
     lines += [f"{eps} feedback episodes (1 s walking, then 4 s of one reactive feedback intent, DR off) and "
               f"{res[names[0]]['random_push'].get('episodes', '?')} random-push episodes per controller "
-              f"(mjx_guidedog/follow_eval.py). Episodes still up when the feedback began: {reached}.", "",
-              "| quantity | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+              f"(mjx_guidedog/follow_eval.py). Episodes still up when the feedback began: {reached}.", ""]
+    lines += tables(res, names)
+    out = a.out or a.run_dir / "follow_summary.md"
+    out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+def tables(res: dict, names) -> list[str]:
+    """Markdown lines: the summary table and the per-intent table, one column per controller."""
+    lines = ["| quantity | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for group, key, label in ROWS:
         lines.append(f"| {label} | " + " | ".join(_cell(res[n][group][key]) for n in names) + " |")
     lines += ["", "Per intent (episodes; force N; motion along the command; falls by cause, fall_cause in "
@@ -72,10 +81,7 @@ def main(argv=None) -> int:
             why = "" if falls is None else "; falls " + (", ".join(f"{c} {k}" for c, k in falls.items() if k) or "0")
             cells.append(f"{n_ep} ep" if force is None else f"{n_ep} ep; {force:.2f} N; {along:+.3f}{why}")
         lines.append(f"| {it} | " + " | ".join(cells) + " |")
-    out = a.out or a.run_dir / "follow_summary.md"
-    out.write_text("\n".join(lines) + "\n")
-    print(f"wrote {out}")
-    return 0
+    return lines
 
 
 if __name__ == "__main__":

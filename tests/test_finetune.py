@@ -240,13 +240,23 @@ def test_follow_fall_rate_counts_against_the_time_limit():
     assert follow_eval.follow_summary({**per, "episode_length": np.array([60, 60, 30])}, 60)["fell_rate"] == 1 / 3
 
 
+@pytest.fixture(scope="module")
+def smoke_runs(tmp_path_factory, base_policy):
+    """One CLI smoke run of each fine-tuning stage on the small base policy: {stage: (dir, result)}."""
+    root = tmp_path_factory.mktemp("smoke")
+    out = {}
+    for stage in ("finetune", "residual"):
+        wd = root / stage
+        out[stage] = wd, subprocess.run([sys.executable, "-m", "mjx_guidedog.train", "--stage", stage, "--preset", "smoke",
+                                         "--init", str(base_policy), "--workdir", str(wd)], env=ENV,
+                                        capture_output=True, text=True, timeout=1500)
+    return out
+
+
 @pytest.mark.parametrize("stage,outputs", [("finetune", ("policy.msgpack", "agent.msgpack")),
                                            ("residual", ("residual.msgpack", "classifier.msgpack"))])
-def test_stage_smoke_run(tmp_path, base_policy, stage, outputs):
-    wd = tmp_path / stage
-    r = subprocess.run([sys.executable, "-m", "mjx_guidedog.train", "--stage", stage, "--preset", "smoke",
-                        "--init", str(base_policy), "--workdir", str(wd)], env=ENV, capture_output=True, text=True,
-                       timeout=1500)
+def test_stage_smoke_run(smoke_runs, stage, outputs):
+    wd, r = smoke_runs[stage]
     assert r.returncode == 0, r.stderr[-3000:]
     for f in ("config.json", "metrics.jsonl", "final_eval.json", "learning_curve.png") + outputs:
         assert (wd / f).is_file(), f
@@ -267,3 +277,36 @@ def test_finetune_refuses_a_policy_of_other_layer_sizes_before_writing(tmp_path,
     assert r.returncode == 2, r.stderr[-2000:]
     assert "redq.actor_hidden" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not wd.exists()
+
+
+def test_follow_compare_puts_the_three_policies_in_one_table(smoke_runs, base_policy, tmp_path):
+    """experiments/follow_compare.py on the two smoke runs: one column per controller (the base alone,
+    the reward-fine-tuned policy, base + residual) with numbers in every summary row, the target
+    check, JSON and PNG; runs from different base policies and incomplete run folders are refused
+    in one line (exit 2) with nothing written."""
+    import shutil
+
+    ft, res = smoke_runs["finetune"][0], smoke_runs["residual"][0]
+    script = Path(__file__).resolve().parents[1] / "experiments" / "follow_compare.py"
+    out = tmp_path / "cmp"
+    run = lambda *args: subprocess.run([sys.executable, str(script), *map(str, args)], env=ENV,  # noqa: E731
+                                       capture_output=True, text=True, timeout=1500)
+    r = run("--finetune", ft, "--residual", res, "--episodes", 2, "--out-dir", out)
+    assert r.returncode == 0, r.stderr[-3000:]
+    md = (out / "follow_compare.md").read_text()
+    assert "| quantity | pre-trained | reward fine-tuned | residual |" in md
+    push = [l for l in md.splitlines() if l.startswith("| return under random pushes (600 steps)")]
+    assert len(push) == 1 and push[0].count("+-") == 3  # (the small base falls before any feedback begins)
+    assert "| mean feedback force, residual / pre-trained |" in md
+    data = json.loads((out / "follow_compare.json").read_text())
+    assert list(data["results"]) == ["pre-trained", "reward fine-tuned", "residual"] and data["arm_tau_s"] == 0.5
+    assert (out / "follow_compare.png").stat().st_size > 2000
+    other = tmp_path / "other"  # the same residual run, but its config names another copy of the base
+    shutil.copytree(res, other)
+    shutil.copy(base_policy, tmp_path / "copy.msgpack")
+    cfg = json.loads((other / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**cfg, "init": str(tmp_path / "copy.msgpack")}))
+    r = run("--finetune", ft, "--residual", other, "--episodes", 2, "--out-dir", tmp_path / "bad")
+    assert r.returncode == 2 and "different pre-trained policies" in r.stderr and not (tmp_path / "bad").exists()
+    r = run("--residual", tmp_path, "--out-dir", tmp_path / "bad")
+    assert r.returncode == 2 and "missing config.json" in r.stderr and not (tmp_path / "bad").exists()

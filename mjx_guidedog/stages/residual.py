@@ -416,25 +416,36 @@ def run(cfg: ResidualConfig, run_dir: Path) -> int:
     meta = {"stage": "residual", "config": config_lib.to_dict(cfg), "base": pre.source}
     rc = train(trainer, run_dir, cfg.seed, meta, init_state=trainer.init, desc="residual")
     if rc == 0 and cfg.follow_episodes > 0 and distributed.is_primary():  # process 0 of several writes it
-        write_follow_report(cfg, run_dir, trainer)
+        write_follow_report(cfg, run_dir)
     return rc
 
 
-def write_follow_report(cfg: ResidualConfig, run_dir: Path, trainer: ResidualTrainer) -> dict:
-    """The follow + push evaluation of base + residual next to the base policy alone."""
-    from .. import policy as policy_lib
-
+def load_run(run_dir: str | Path):
+    """(cfg, make_controller) of a finished residual run directory: config.json, residual.msgpack and
+    the jointly trained classifier.msgpack (whose window and features it was trained with); the
+    base policy is read from the config's init. make_controller(env) -> ResidualController."""
+    run_dir = Path(run_dir)
+    cfg = config_lib.from_dict(ResidualConfig, json.loads((run_dir / "config.json").read_text()))
+    cls_init = clf.load_classifier(run_dir / "classifier.msgpack")
+    trainer = ResidualTrainer(cfg, pretrained.load(cfg.init), cls_init)
     template = {"actor": trainer.agent.init(jax.random.PRNGKey(0)).actor, "norm": nz.init(trainer.res_obs_dim)}
     tree, _ = ckpt.load_tree(run_dir / "residual.msgpack", template)
-    cls_params, _ = clf.load_classifier(run_dir / "classifier.msgpack")
-    base = policy_lib.load(cfg.init)
 
-    def residual_ctrl(env):
-        hook = ClassifierHook(cls_params, trainer.window, trainer.features)
+    def make_controller(env):
+        hook = ClassifierHook(cls_init[0], trainer.window, trainer.features)
         return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
                                   tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier,
                                   obs_window=cfg.obs_window)
 
+    return cfg, make_controller
+
+
+def write_follow_report(cfg: ResidualConfig, run_dir: Path) -> dict:
+    """The follow + push evaluation of base + residual next to the base policy alone."""
+    from .. import policy as policy_lib
+
+    _, residual_ctrl = load_run(run_dir)
+    base = policy_lib.load(cfg.init)
     res = {"pretrained": follow_eval.evaluate_controller(cfg.env, lambda env: PolicyController(env, base),
                                                          cfg.follow_episodes, seed=cfg.seed),
            "residual": follow_eval.evaluate_controller(cfg.env, residual_ctrl, cfg.follow_episodes, seed=cfg.seed),
