@@ -13,7 +13,8 @@ steps; 600 = the time limit) and, for the fine-tuning runs, which log it, the me
 harness handle (N). Left column: the
 pre-training run against its env steps; right column: each fine-tuning run against the env steps
 since it began (a fine-tune is a small fraction of a pre-training run: on one axis it would be a
-dot), with the pre-training run's last logged value as a dashed grey line.
+dot; log scale, so 1e5-step CPU runs show beside 1e7-step GPU runs), with the pre-training run's
+last logged value as a dashed grey line.
 
 Outputs in OUT_DIR: finetune_curves.png and finetune_curves.md (command, machine, a table of each
 run's env steps, wall time and first / last logged values). Nothing is trained here.
@@ -102,7 +103,10 @@ def plot(pre: dict, runs: dict, png: Path, title: str) -> None:
     axes[0][0].set_title("pre-training")
     axes[0][1].set_title("fine-tuning (from the pre-trained policy)")
     axes[-1][0].set_xlabel("env steps")
-    axes[-1][1].set_xlabel("env steps since the fine-tune began")
+    axes[-1][1].set_xlabel("env steps since the fine-tune began (log scale)")
+    for left, right in axes:
+        if right.lines:
+            right.set_xscale("log")  # CPU fine-tunes (1e5 env steps) beside GPU ones (1e7)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     save_figure(fig, png)
