@@ -228,7 +228,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from mjx_guidedog import follow_eval, policy as policy_lib
-    from mjx_guidedog.agents.classifier import FEATURE_DIMS
+    from mjx_guidedog.agents.classifier import features_width
     from mjx_guidedog.env import GuideDogEnv
     from mjx_guidedog.progress import Progress
     from mjx_guidedog.stages.residual import residual_env
@@ -242,7 +242,7 @@ def main(argv=None) -> int:
     k_roll, k_split, k_probe = jax.random.split(jax.random.PRNGKey(a.seed), 3)
     print(f"rolling out {a.episodes} feedback episodes x {a.steps} steps (one compile)", flush=True)
     data = collect(env, pol, a.episodes, a.steps, a.window, k_roll)
-    xs = inputs_of(data, sum(FEATURE_DIMS[f] for f in ("torque", "joint_vel", "imu")))
+    xs = inputs_of(data, features_width(("torque", "joint_vel", "imu")))
     perm = np.asarray(jax.random.permutation(k_split, a.episodes))
     test_ep = np.zeros(a.episodes, bool)
     test_ep[perm[: a.episodes // 4]] = True

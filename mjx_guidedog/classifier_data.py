@@ -82,7 +82,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import robot
-from .agents.classifier import FEATURE_DIMS, step_features
+from .agents.classifier import FEATURE_DIMS, features_width, step_features
 from .config import to_dict
 from .errors import GuidedogInputError
 
@@ -183,7 +183,7 @@ class DataConfig:
 
     @property
     def feature_dim(self) -> int:
-        return sum(FEATURE_DIMS[f] for f in self.features)
+        return features_width(self.features)
 
 
 # --------------------------------------------------------------------------------- controllers

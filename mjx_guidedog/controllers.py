@@ -134,7 +134,7 @@ class ResidualController:
     def init(self, num_envs):
         ring = None
         if self.obs_window:
-            dim = sum(clf.FEATURE_DIMS[f] for f in self.classifier.features)
+            dim = clf.features_width(self.classifier.features)
             ring = jnp.zeros((num_envs, self.obs_window, dim))
         return self.classifier.init(num_envs), ring
 

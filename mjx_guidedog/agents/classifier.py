@@ -256,6 +256,12 @@ def stream_reset(carry: StreamCarry, done: jax.Array) -> StreamCarry:
 FEATURE_DIMS = {"torque": 12, "joint_vel": 12, "imu": 4}  # per-step feature groups, in this order
 
 
+def features_width(features=("torque",)) -> int:
+    """Width of one step of classifier input for these feature groups (see step_features); the
+    width a trained classifier expects is feature_dim(params)."""
+    return sum(FEATURE_DIMS[f] for f in features)
+
+
 def mirror_features(windows, features=("torque",)):
     """The left-right mirror image of feature windows (..., F): the A1 is symmetric about its
     sagittal plane, so mirroring a trajectory gives another valid one with the mirrored force (a

@@ -175,7 +175,7 @@ class ResidualTrainer(MeshParallel):
         self.cls_params0, meta = cls_init if cls_init else (None, {})
         self.window = int(meta.get("window") or cfg.classifier_window)
         self.features = tuple(meta.get("features", ("torque",)))
-        self.feat_dim = sum(clf.FEATURE_DIMS[f] for f in self.features)
+        self.feat_dim = clf.features_width(self.features)
         check_obs_window(cfg, self.window)
         base_feat = pretrained.hidden_widths(pre.actor)[-1]  # the base's feature vector: its last hidden layer
         self.res_obs_dim = 12 + base_feat + 1 + cfg.obs_window * self.feat_dim
