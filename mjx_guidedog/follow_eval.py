@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import quat as Q
 from .env import EnvConfig, GuideDogEnv
 from .env.perturbations import TWIST_LEFT, TWIST_RIGHT
 from .evaluation import eval_env_config, summarize
@@ -64,8 +65,7 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
             # along-command motion, from the state the step ends in (before any auto-reset: the
             # episode's own values; ended episodes stop accumulating)
             v = nxt.pipeline_state.qvel[:, 0:2]
-            yaw = jax.vmap(lambda q: jnp.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2)))(
-                nxt.pipeline_state.qpos[:, 3:7])
+            yaw = Q.yaw(nxt.pipeline_state.qpos[:, 3:7])
             dv_cmd = fb.hand_vel - fb.ref_velocity
             u = dv_cmd / jnp.maximum(jnp.linalg.norm(dv_cmd, axis=-1, keepdims=True), 1e-6)
             lin = jnp.sum((v - fb.ref_velocity) * u, -1)
