@@ -416,18 +416,21 @@ def run(cfg: ResidualConfig, run_dir: Path) -> int:
     meta = {"stage": "residual", "config": config_lib.to_dict(cfg), "base": pre.source}
     rc = train(trainer, run_dir, cfg.seed, meta, init_state=trainer.init, desc="residual")
     if rc == 0 and cfg.follow_episodes > 0 and distributed.is_primary():  # process 0 of several writes it
-        write_follow_report(cfg, run_dir)
+        write_follow_report(cfg, run_dir, trainer)
     return rc
 
 
-def load_run(run_dir: str | Path):
+def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None):
     """(cfg, make_controller) of a finished residual run directory: config.json, residual.msgpack and
     the jointly trained classifier.msgpack (whose window and features it was trained with); the
-    base policy is read from the config's init. make_controller(env) -> ResidualController."""
+    base policy is read from the config's init. make_controller(env) -> ResidualController.
+    trainer: the run's own ResidualTrainer when the caller still has it (saves rebuilding the env
+    and the networks); only its shapes and the frozen base are used, the weights come from run_dir."""
     run_dir = Path(run_dir)
     cfg = config_lib.from_dict(ResidualConfig, json.loads((run_dir / "config.json").read_text()))
     cls_init = clf.load_classifier(run_dir / "classifier.msgpack")
-    trainer = ResidualTrainer(cfg, pretrained.load(cfg.init), cls_init)
+    if trainer is None:
+        trainer = ResidualTrainer(cfg, pretrained.load(cfg.init), cls_init)
     template = {"actor": trainer.agent.init(jax.random.PRNGKey(0)).actor, "norm": nz.init(trainer.res_obs_dim)}
     tree, _ = ckpt.load_tree(run_dir / "residual.msgpack", template)
 
@@ -440,11 +443,12 @@ def load_run(run_dir: str | Path):
     return cfg, make_controller
 
 
-def write_follow_report(cfg: ResidualConfig, run_dir: Path) -> dict:
-    """The follow + push evaluation of base + residual next to the base policy alone."""
+def write_follow_report(cfg: ResidualConfig, run_dir: Path, trainer: ResidualTrainer | None = None) -> dict:
+    """The follow + push evaluation of base + residual next to the base policy alone (trainer: see
+    load_run)."""
     from .. import policy as policy_lib
 
-    _, residual_ctrl = load_run(run_dir)
+    _, residual_ctrl = load_run(run_dir, trainer)
     base = policy_lib.load(cfg.init)
     res = {"pretrained": follow_eval.evaluate_controller(cfg.env, lambda env: PolicyController(env, base),
                                                          cfg.follow_episodes, seed=cfg.seed),
