@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# One device call: the classifier stage's gpu preset (4096 envs collecting, 40k LSTM updates; ~9 min
-# with the window sweep: --set train.sweep_updates=0 in SETS keeps it well inside a 10-minute call),
+# One device call: the classifier stage's gpu preset (8192 envs collecting 960k windows, 40k LSTM
+# updates: 553 s on an H200 with --set train.sweep_updates=0 in SETS, which a 10-minute call needs;
+# --set train.window_lengths=[64] also drops ~40 s of baseline sweep),
 # the robot driven by the committed pre-trained H100 policy (--init), then the results page.
 # Everything in one tarball under $OUT; whatever exists is packed if the stage runs out of time.
 set -u

@@ -99,12 +99,14 @@ _SMOKE_DATA = cd.DataConfig(window=16, label_steps=4, conditions=("both",), num_
                             max_chunks=4, train_windows=256, test_windows=128, min_overlap=0.0)
 PRESETS = {
     "cpu": Config(preset="cpu"),  # about 20 minutes on the 2-core dev machine
-    # gpu: joint velocities and IMU beside the torques, 64-step (2.1 s) windows, 128 units, 240 000
-    # training windows from 7.4 M env steps of 4096 envs, and a seen set: 96.4% on held-out people
-    # in 456 s on one H100 without the window sweep (experiments/results/classifier_gpu_h100_2x_rollouts/);
-    # with half the rollouts 95.0% (classifier_gpu_h100_features/), torque only 86.5% (classifier_gpu_h100/)
+    # gpu: joint velocities and IMU beside the torques, 64-step (2.1 s) windows, 128 units, 960 000
+    # training windows from 27 M env steps of 8192 envs (~7 GB of float32 windows in host and GPU
+    # memory), and a seen set: 97.6% on held-out people in 553 s on one H200 without the LSTM
+    # window sweep (experiments/results/classifier_gpu_h200_8x_rollouts/); with a quarter of the
+    # rollouts 96.4% (classifier_gpu_h100_2x_rollouts/), with an eighth 95.0%
+    # (classifier_gpu_h100_features/), torque only 86.5% (classifier_gpu_h100/)
     "gpu": Config(preset="gpu",
-                  data=cd.DataConfig(num_envs=4096, chunk_steps=300, train_windows=240000, test_windows=20000,
+                  data=cd.DataConfig(num_envs=8192, chunk_steps=300, train_windows=960000, test_windows=20000,
                                      seen_windows=20000, window=64, max_chunks=30,
                                      features=("torque", "joint_vel", "imu")),
                   model=ModelConfig(hidden=128, window=64),
