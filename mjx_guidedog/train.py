@@ -9,7 +9,8 @@
     --workdir DIR        the run directory (default runs/<stage>-<perturb>-s<seed>); the same command
                          with the same workdir resumes from its last complete checkpoint
     --set key=value      dotted config overrides, repeatable (e.g. --set redq.batch_size=1024)
-    --init PATH          the pre-trained run a fine-tuning stage starts from
+    --init PATH          the run (or policy) a stage starts from: pretrain continues it (curriculum),
+                         finetune / residual fine-tune on it, classifier drives the robot with it
     --classifier PATH    a trained classifier.msgpack (finetune input, residual starting point)
     --devices N          local devices to split the training over (default: all)
     --coordinator HOST:PORT|auto, --num-processes N, --process-id I
@@ -60,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--process-id", type=int, default=None)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--init", type=Path, default=None,
-                   help="pre-trained run (finetune/residual) or policy to use (classifier)")
+                   help="run or policy to start from (pretrain: a curriculum; finetune/residual: the pre-trained "
+                        "base) or to drive the robot (classifier)")
     p.add_argument("--classifier", type=Path, default=None,
                    help="a trained classifier.msgpack (finetune: observation input; residual: starting point)")
     p.add_argument("--allow-config-change", action="store_true")

@@ -140,3 +140,39 @@ def test_restoring_a_checkpoint_of_another_state_structure_is_a_clear_error(tmp_
         checkpoint.restore(checkpoint.manager(tmp_path),
                            target={"a": np.zeros(3), "b": np.zeros(2), "c": np.zeros(1)})
     assert str(tmp_path.resolve() / "checkpoints" / "3") in str(e.value)
+
+
+def test_init_starts_pretraining_from_an_earlier_run(tmp_path, smoke_run):
+    """--init: the new run's first state holds the earlier run's actor, critics and normaliser
+    (a run dir) or its actor and normaliser with fresh critics (a policy bundle), and the CLI
+    trains on from there; a policy of other layer sizes is refused before any run dir exists."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    from mjx_guidedog.stages import pretrain, pretrained
+    from mjx_guidedog.stages.offpolicy import OffPolicyTrainer
+
+    wd, _ = smoke_run
+    base = pretrain.PRESETS["smoke"]
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    assert pretrain.initial_state(base, None) is None  # no --init: the loop's fresh networks
+    for src, has_critics in ((wd, True), (wd / "policy.msgpack", False)):
+        cfg = dataclasses.replace(base, init=str(src), env=dataclasses.replace(base.env, perturb=dataclasses.replace(
+            base.env.perturb, mode="both")))
+        trainer = OffPolicyTrainer(cfg.env, cfg.redq, cfg.train)
+        ts = pretrain.initial_state(cfg, trainer)(jax.random.PRNGKey(3))
+        pre = pretrained.load(src)
+        assert same(ts.agent.actor, pre.actor) and same(ts.norm, pre.norm)
+        fresh = trainer.agent.init(jax.random.PRNGKey(cfg.seed + 1)).critic
+        assert same(ts.agent.critic, pre.agent.critic if has_critics else fresh)
+        assert has_critics == (pre.agent is not None)
+
+    run = tmp_path / "from_init"
+    r = _run(["--workdir", str(run), "--perturb", "both", "--init", str(wd), "--set", "train.initial_random_steps=0"])
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads((run / "config.json").read_text())["init"] == str(wd)
+    bad = _run(["--workdir", str(tmp_path / "bad"), "--init", str(wd), "--set", "redq.actor_hidden=[16,16]"], timeout=180)
+    assert bad.returncode == 2 and "actor_hidden" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "bad").exists()

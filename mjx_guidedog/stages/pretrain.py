@@ -1,6 +1,7 @@
 """Pre-training (PAPER III): imitate the pace clip with REDQ under a chosen perturbation variant.
 
     python -m mjx_guidedog.train --stage pretrain [--perturb none|gait|random|both] [--preset cpu|gpu|smoke]
+                                 [--init RUN_OR_POLICY]
 
 Presets (the default is sized to the machine: "gpu" when JAX sees an accelerator, else "cpu"):
   cpu    about 10 minutes on 2 CPU cores: 32 envs, smaller networks (256, 256), 10 critics, 200k env
@@ -11,6 +12,13 @@ Presets (the default is sized to the machine: "gpu" when JAX sees an accelerator
   smoke  seconds, for CI: tiny networks and budget.
 Domain randomisation (REFERENCE §7) is on in every preset except smoke, and the episode-length
 curriculum (50 -> 600 steps, cubic) runs over the first half of the budget.
+
+--init starts from an earlier run instead of from scratch: a curriculum, e.g. a walking policy
+taken on to varied reference speeds or new forces. A run directory gives its actor, critics and
+normaliser (agent.msgpack); a bare policy bundle gives the actor and normaliser, with fresh critics.
+The normaliser keeps its statistics (it stays frozen if it was). With a walking actor you will
+usually also want --set train.initial_random_steps=0 (no uniform-random warm-up transitions) and
+--set env.episode.curriculum=false (full-length episodes from the start).
 """
 
 from __future__ import annotations
@@ -18,15 +26,18 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import jax
+
 from ..agents.redq import REDQConfig
 from ..env import EnvConfig, EpisodeConfig, PerturbConfig, RandomizationConfig
-from . import backend_is_accelerator
+from . import backend_is_accelerator, pretrained
 from .offpolicy import LoopConfig, OffPolicyTrainer, policy_meta, train
 
 
 @dataclasses.dataclass(frozen=True)
 class PretrainConfig:
     seed: int = 0
+    init: str = ""  # an earlier run or policy bundle to start from ("" = from scratch); see above
     env: EnvConfig = EnvConfig()
     redq: REDQConfig = REDQConfig()
     train: LoopConfig = LoopConfig()
@@ -90,7 +101,23 @@ def apply_cli(cfg: PretrainConfig, args) -> PretrainConfig:
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, total_env_steps=args.steps))
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, seed=args.seed)
+    if getattr(args, "init", None) is not None:
+        cfg = dataclasses.replace(cfg, init=str(args.init))
     return cfg
+
+
+def check_inputs(cfg: PretrainConfig) -> None:
+    if cfg.init:
+        pretrained.check_actor_sizes(pretrained.load(cfg.init), cfg.redq.actor_hidden)
+
+
+def initial_state(cfg: PretrainConfig, trainer: OffPolicyTrainer):
+    """The train loop's init_state: None (fresh networks) or one that starts from cfg.init."""
+    if not cfg.init:
+        return None
+    agent_state, norm = pretrained.widen(pretrained.load(cfg.init), trainer.obs_dim, trainer.agent,
+                                         jax.random.PRNGKey(cfg.seed + 1))
+    return lambda key: trainer.init(key, agent_state, norm)
 
 
 def default_run_name(cfg: PretrainConfig) -> str:
@@ -100,4 +127,5 @@ def default_run_name(cfg: PretrainConfig) -> str:
 def run(cfg: PretrainConfig, run_dir: Path) -> int:
     trainer = OffPolicyTrainer(cfg.env, cfg.redq, cfg.train)
     meta = policy_meta("pretrain", cfg.env, cfg.redq, trainer.obs_dim, trainer.act_dim)
-    return train(trainer, run_dir, cfg.seed, meta, desc=f"pretrain[{cfg.env.perturb.mode}]")
+    return train(trainer, run_dir, cfg.seed, meta, init_state=initial_state(cfg, trainer),
+                 desc=f"pretrain[{cfg.env.perturb.mode}]")
