@@ -4,11 +4,12 @@
         control steps/s and physics steps/s of the full batched env step vs num_envs, the
         overhead ratio (full env step time / bare vmapped mjx.step x substeps, same model, same
         batch) and the first compile time of reset + step.
-    python -m mjx_guidedog.bench redq [--batches 512,4096,16384] [--heads 10] [--out FILE]
+    python -m mjx_guidedog.bench redq [--batches 512,4096,16384] [--heads 10] [--critic-dtype float32|bfloat16] [--out FILE]
         critic updates/s and gradient samples/s (batch x updates/s) of one REDQ critic update
         (target from M = 2 heads, regression of all N heads, Polyak), the vmapped stacked
         ensemble vs a Python loop over per-head jitted updates, in the same run, with the update's
-        dense-layer FLOPs and the TFLOP/s each path reaches.
+        dense-layer FLOPs and the TFLOP/s each path reaches. --critic-dtype: the critics' hidden
+        layers compute in that dtype in both paths (redq.critic_dtype).
 Timings: warm-up call first (compile excluded), then the median of repeated timed calls, each
 ended with block_until_ready.
 """
@@ -128,7 +129,8 @@ def critic_update_flops(heads: int, batch: int, obs_dim: int, act_dim: int, crit
     return batch * (actor + subset * critic + 3 * heads * critic)
 
 
-def bench_redq(batches: list[int], heads: int, updates: int = 10, repeats: int = 5) -> list[dict]:
+def bench_redq(batches: list[int], heads: int, updates: int = 10, repeats: int = 5,
+               critic_dtype: str = "float32") -> list[dict]:
     import optax
 
     from .agents import networks as nets
@@ -138,7 +140,7 @@ def bench_redq(batches: list[int], heads: int, updates: int = 10, repeats: int =
     obs_dim, act_dim = 160, 12
     rows = []
     for B in batches:
-        agent = REDQ(REDQConfig(num_critics=heads, batch_size=B), obs_dim, act_dim)
+        agent = REDQ(REDQConfig(num_critics=heads, batch_size=B, critic_dtype=critic_dtype), obs_dim, act_dim)
         st = agent.init(jax.random.PRNGKey(0))
         k = jax.random.PRNGKey(1)
         batch = Transition(obs=jax.random.normal(k, (B, obs_dim)), action=jax.random.uniform(k, (B, act_dim), minval=-1, maxval=1),
@@ -195,14 +197,16 @@ def bench_redq(batches: list[int], heads: int, updates: int = 10, repeats: int =
         flops = critic_update_flops(heads, B, obs_dim, act_dim, agent.cfg.critic_hidden, agent.cfg.actor_hidden,
                                     agent.cfg.subset_size)
         rows.append(dict(batch=B, heads=heads, vmapped_ups=1 / t_v, loop_ups=1 / t_l, ratio=t_l / t_v, flops=flops,
-                         critic_hidden=list(agent.cfg.critic_hidden)))
+                         critic_hidden=list(agent.cfg.critic_hidden), critic_dtype=critic_dtype))
         print(f"  batch {B}: vmapped {1 / t_v:.1f} updates/s, loop {1 / t_l:.1f} updates/s", flush=True)
     return rows
 
 
 def redq_table(rows, device: str) -> str:
     hidden = rows[0]["critic_hidden"] if rows else []
-    lines = [f"device: {device}; jax {jax.__version__}; critic MLP {hidden}, obs 160, action 12, target min over M = 2",
+    dtype = rows[0]["critic_dtype"] if rows else "float32"
+    lines = [f"device: {device}; jax {jax.__version__}; critic MLP {hidden} (hidden layers compute in {dtype}, both "
+             f"paths), obs 160, action 12, target min over M = 2",
              "", "| N heads | batch | vmapped critic updates/s | vmapped gradient samples/s | Python-loop updates/s | "
                  "Python-loop samples/s | speed-up | GFLOP per update | vmapped TFLOP/s | Python-loop TFLOP/s |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -228,6 +232,8 @@ def main(argv=None) -> int:
     pr = sub.add_parser("redq")
     pr.add_argument("--batches", default="512,4096,16384")
     pr.add_argument("--heads", type=int, default=10)
+    pr.add_argument("--critic-dtype", default="float32",
+                    help="compute dtype of the critics' hidden layers in both paths: float32 or bfloat16")
     pr.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     dev = _device()
@@ -241,7 +247,10 @@ def main(argv=None) -> int:
     else:
         if args.heads < 2:
             raise GuidedogInputError("--heads", "must be >= 2 (the target uses 2 heads)")
-        table = redq_table(bench_redq(_ints("--batches", args.batches), args.heads), dev)
+        if args.critic_dtype not in ("float32", "bfloat16"):
+            raise GuidedogInputError("--critic-dtype", f"must be float32 or bfloat16, not {args.critic_dtype!r}")
+        table = redq_table(bench_redq(_ints("--batches", args.batches), args.heads,
+                                      critic_dtype=args.critic_dtype), dev)
     cmd = "python -m mjx_guidedog.bench " + " ".join(argv if argv is not None else sys.argv[1:])
     text = f"# bench {args.what}\n\nCommand: `{cmd}`\n\n{table}\n"
     print(text)

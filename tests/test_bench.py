@@ -37,3 +37,12 @@ def test_bench_rejects_bad_flags_without_writing(tmp_path):
     assert r.returncode == 2 and "--heads" in r.stderr and not out.exists()
     r = _bench("redq", "--batches", "8,x", "--out", out)
     assert r.returncode == 2 and "--batches" in r.stderr and not out.exists()
+
+
+def test_bench_redq_bfloat16_critics_run_and_are_named(tmp_path):
+    out = tmp_path / "bench_bf16.md"
+    r = _bench("redq", "--batches", "8", "--heads", "2", "--critic-dtype", "bfloat16", "--out", out)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "compute in bfloat16" in out.read_text()
+    r = _bench("redq", "--critic-dtype", "float16", "--out", tmp_path / "x.md")
+    assert r.returncode == 2 and "--critic-dtype" in r.stderr and not (tmp_path / "x.md").exists()

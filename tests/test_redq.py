@@ -115,6 +115,29 @@ def test_vmapped_ensemble_equals_loop_over_heads():
     assert float(jnp.std(q[:, 0])) > 1e-3
 
 
+def test_bfloat16_critics_keep_float32_state_and_match_float32():
+    """redq.critic_dtype=bfloat16: the same parameters (float32, same tree), Q-values, losses and
+    gradients in float32, Q within bfloat16 rounding of the float32 critics', and a critic step
+    that changes every head."""
+    cfg = REDQConfig(num_critics=3, critic_hidden=(64, 64), batch_size=32)
+    f32 = REDQ(cfg, OBS, ACT)
+    bf16 = REDQ(REDQConfig(**{**cfg.__dict__, "critic_dtype": "bfloat16"}), OBS, ACT)
+    st = f32.init(jax.random.PRNGKey(5))
+    assert jax.tree_util.tree_structure(bf16.init(jax.random.PRNGKey(5))) == jax.tree_util.tree_structure(st)
+    k = jax.random.PRNGKey(6)
+    obs, act = jax.random.normal(k, (32, OBS)), jax.random.uniform(k, (32, ACT), minval=-1, maxval=1)
+    q32, q16 = f32.q_all(st.critic, obs, act), bf16.q_all(st.critic, obs, act)
+    assert q16.dtype == jnp.float32 and q16.shape == (3, 32)
+    scale = float(jnp.max(jnp.abs(q32)))
+    assert 0 < float(jnp.max(jnp.abs(q16 - q32))) < 0.05 * scale  # bfloat16 rounding, not another function
+    batch = replay.Transition(obs=obs, action=act, reward=jnp.ones(32), next_obs=obs[::-1], discount=jnp.ones(32))
+    new, m = jax.jit(bf16.critic_step)(st, batch, k)
+    assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(new.critic))
+    assert np.isfinite(float(m["critic_loss"]))
+    moved = jax.tree_util.tree_map(lambda a, b: jnp.max(jnp.abs(a - b), axis=tuple(range(1, a.ndim))), new.critic, st.critic)
+    assert all(bool(jnp.all(x > 0)) for x in jax.tree_util.tree_leaves(moved))
+
+
 def test_subsets_are_m_distinct_heads():
     agent = REDQ(REDQConfig(num_critics=10, subset_size=3), OBS, ACT)
     subs = np.asarray(jax.vmap(agent.subset)(jax.random.split(jax.random.PRNGKey(0), 2000)))

@@ -23,12 +23,16 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
+    # Compute dtype of the hidden layers (parameters stay float32): bfloat16 halves the memory
+    # traffic of the (batch x width) activations; the output layer always computes in float32.
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x):
+        dt = jnp.dtype(self.dtype)
         for i, h in enumerate(self.hidden):
-            x = nn.relu(nn.Dense(h, name=f"dense_{i}")(x))
-        return nn.Dense(self.out, name=f"dense_{len(self.hidden)}")(x)
+            x = nn.relu(nn.Dense(h, dtype=dt, name=f"dense_{i}")(x))
+        return nn.Dense(self.out, dtype=jnp.float32, name=f"dense_{len(self.hidden)}")(x.astype(jnp.float32))
 
 
 class Actor(nn.Module):
@@ -46,10 +50,11 @@ class Actor(nn.Module):
 
 class Critic(nn.Module):
     hidden: Sequence[int] = (512, 256)
+    dtype: str = "float32"  # hidden-layer compute dtype (REDQConfig.critic_dtype); Q is float32
 
     @nn.compact
     def __call__(self, obs, action):
-        return MLP(self.hidden, 1, name="mlp")(jnp.concatenate([obs, action], -1))[..., 0]
+        return MLP(self.hidden, 1, self.dtype, name="mlp")(jnp.concatenate([obs, action], -1))[..., 0]
 
 
 def deterministic_action(actor: Actor, params, obs_norm):

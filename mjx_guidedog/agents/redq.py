@@ -48,6 +48,11 @@ class REDQConfig:
     target_entropy: float | None = None  # default: -action_dim
     ft_exploration_std: float = 0.15  # normalised action units (FT)
     grad_clip: float = 0.0  # global-norm clip of each gradient; 0 = off
+    # Compute dtype of the critics' hidden layers: "bfloat16" keeps float32 parameters, optimiser
+    # state, Q-values and losses but stores the (N x batch x width) activations in half the bytes,
+    # which is what bounds the fused ensemble update at large batch (experiments/results/
+    # bench_redq_h100_precision). Not yet used in a training run.
+    critic_dtype: Literal["float32", "bfloat16"] = "float32"
 
     def validate(self):
         if not 1 <= self.subset_size <= self.num_critics:
@@ -56,6 +61,8 @@ class REDQConfig:
             return "redq.batch_size and redq.critic_updates_per_actor_update must be >= 1"
         if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:
             return "redq.gamma must be in (0, 1) and redq.tau in (0, 1]"
+        if self.critic_dtype not in ("float32", "bfloat16"):
+            return "redq.critic_dtype must be float32 or bfloat16"
         return None
 
 
@@ -82,7 +89,7 @@ class REDQ:
         self.axis_name = axis_name
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.actor_net = nets.Actor(tuple(cfg.actor_hidden), action_dim)
-        self.critic_net = nets.Critic(tuple(cfg.critic_hidden))
+        self.critic_net = nets.Critic(tuple(cfg.critic_hidden), cfg.critic_dtype)
         clip = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
         self.actor_tx = optax.chain(*clip, optax.adam(cfg.actor_lr))
         self.critic_tx = optax.chain(*clip, optax.adam(cfg.critic_lr))
