@@ -104,6 +104,24 @@ def test_ft_variant_target_uses_target_actor_and_no_entropy(tiny):
     assert 0.05 < float(jnp.std(a - ft.act(st.actor, batch.obs))) < 0.3
 
 
+def test_update_without_actor_keeps_the_actor_and_trains_the_critics(tiny):
+    """update_actor=False (critic warm-up, traced): actor, its target, temperature and their
+    optimiser states unchanged, critics moved; True moves the actor. Same compiled function."""
+    agent, st, batch, _ = tiny
+    st = st.replace(actor=agent.init(jax.random.PRNGKey(9)).actor)  # a non-degenerate actor
+    upd = jax.jit(lambda st, flag, n: agent.update(st, lambda k: batch, jax.random.PRNGKey(4), n, flag)[0],
+                  static_argnums=2)
+    frozen, moved = upd(st, jnp.asarray(False), 2), upd(st, jnp.asarray(True), 2)
+    leaves = lambda t: jax.tree_util.tree_leaves(t)
+    for f in ("actor", "actor_target", "actor_opt", "log_alpha", "alpha_opt"):
+        assert all(np.array_equal(a, b) for a, b in zip(leaves(getattr(frozen, f)), leaves(getattr(st, f)))), f
+    assert not all(np.array_equal(a, b) for a, b in zip(leaves(frozen.critic), leaves(st.critic)))
+    # one round (G critic steps, then the actor step): the critics do not depend on the flag
+    one_frozen, one_moved = upd(st, jnp.asarray(False), 1), upd(st, jnp.asarray(True), 1)
+    assert all(np.array_equal(a, b) for a, b in zip(leaves(one_frozen.critic), leaves(one_moved.critic)))
+    assert not all(np.array_equal(a, b) for a, b in zip(leaves(moved.actor), leaves(st.actor)))
+
+
 def test_vmapped_ensemble_equals_loop_over_heads():
     agent = REDQ(REDQConfig(num_critics=5, critic_hidden=(16, 16)), OBS, ACT)
     st = agent.init(jax.random.PRNGKey(2))

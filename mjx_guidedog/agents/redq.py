@@ -214,9 +214,11 @@ class REDQ:
 
     # ------------------------------------------------------------------------------- the scan
     def update(self, st: REDQState, sample: Callable[[jax.Array], Transition], key,
-               num_actor_updates: int) -> tuple[REDQState, dict]:
+               num_actor_updates: int, update_actor=True) -> tuple[REDQState, dict]:
         """num_actor_updates x (G critic updates, then one actor update), all inside lax.scan.
-        `sample(key)` returns a minibatch with normalised observations."""
+        `sample(key)` returns a minibatch with normalised observations. update_actor (a Python or
+        traced bool): False keeps the actor, its target, the temperature and their optimiser
+        states as they are (critic warm-up; the actor step is still computed, its result dropped)."""
         G = self.cfg.critic_updates_per_actor_update
 
         def critic_body(st, k):
@@ -226,8 +228,12 @@ class REDQ:
         def outer(st, k):
             kc, kb, ka = jax.random.split(k, 3)
             st, cm = jax.lax.scan(critic_body, st, jax.random.split(kc, G))
-            st, am = self.actor_step(st, sample(kb).obs, ka)
-            return st, {**jax.tree_util.tree_map(jnp.mean, cm), **am}
+            new, am = self.actor_step(st, sample(kb).obs, ka)
+            if update_actor is not True:
+                keep = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(update_actor, x, y), a, b)
+                new = new.replace(**{f: keep(getattr(new, f), getattr(st, f)) for f in
+                                     ("actor", "actor_target", "actor_opt", "log_alpha", "alpha_opt")})
+            return new, {**jax.tree_util.tree_map(jnp.mean, cm), **am}
 
         st, m = jax.lax.scan(outer, st, jax.random.split(key, num_actor_updates))
         return st, jax.tree_util.tree_map(jnp.mean, m)

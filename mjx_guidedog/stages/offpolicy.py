@@ -51,6 +51,10 @@ class LoopConfig:
     steps_per_iter: int = 16  # env steps per env per iteration
     critic_updates_per_iter: int = 20  # a multiple of redq.critic_updates_per_actor_update
     initial_random_steps: int = 20_000  # env steps of uniform random actions before learning (FT)
+    # Env steps after the random ones during which only the critics learn (the actor, its target
+    # and the temperature stay put). For a pre-trained actor with fresh critics (an --init policy
+    # bundle): its first actor updates would otherwise follow random Q-functions.
+    actor_warmup_env_steps: int = 0
     replay_capacity: int = 1_000_000  # transitions (rounded up to a multiple of the insert size)
     normalizer_freeze: int = 30_000  # observations after which the normaliser is frozen (FT)
     log_every: int = 10  # iterations
@@ -70,9 +74,15 @@ class LoopConfig:
             return "train.* sizes must be >= 1"
         if self.devices < 0:
             return "train.devices must be >= 0 (0 = all local devices)"
-        if self.critic_updates_per_iter < 0 or self.initial_random_steps < 0:
-            return "train.critic_updates_per_iter and train.initial_random_steps must be >= 0"
+        if self.critic_updates_per_iter < 0 or self.initial_random_steps < 0 or self.actor_warmup_env_steps < 0:
+            return "train.critic_updates_per_iter, initial_random_steps and actor_warmup_env_steps must be >= 0"
         return None
+
+    def actor_learns(self, env_steps):
+        """REDQ.update's update_actor at this env step count: True (static) without a warm-up."""
+        if not self.actor_warmup_env_steps:
+            return True
+        return env_steps >= self.initial_random_steps + self.actor_warmup_env_steps
 
     @property
     def insert_size(self) -> int:
@@ -302,7 +312,8 @@ class OffPolicyTrainer(MeshParallel):
                 b = replay.sample(buffer, self._device_key(k), self.local_batch)
                 return b._replace(obs=nz.normalize(norm, b.obs), next_obs=nz.normalize(norm, b.next_obs))
 
-            agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates)
+            agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates,
+                                           l.actor_learns(ts.env_steps))
             metrics.update(um)
             updates = updates + self.loop.critic_updates_per_iter
         ts = TrainState(agent=agent_state, norm=norm, env=env_state, buffer=buffer, key=key,

@@ -299,7 +299,8 @@ class ResidualTrainer(MeshParallel):
                 b = replay.sample(buffer, self._device_key(k), self.local_batch)  # this device's slice
                 return b._replace(obs=nz.normalize(norm, b.obs), next_obs=nz.normalize(norm, b.next_obs))
 
-            agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates)
+            agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates,
+                                           l.actor_learns(ts.env_steps))
             metrics.update(um)
             updates = updates + l.critic_updates_per_iter
             cls_state, cm = classifier_updates(cls_state, win, k_cls, c.classifier_updates_per_iter, self.local_cls_batch,
