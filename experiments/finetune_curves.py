@@ -61,8 +61,12 @@ def read_run(arg: str, what: str) -> dict:
     if not out["eval_return"] and not out["train_episode_return"]:
         raise GuidedogInputError(path, "logs neither eval_return nor train_episode_return")
     cfg = Path(arg) / "config.json"
-    init = json.loads(cfg.read_text()).get("init", "") if cfg.is_file() else ""
-    return {"dir": arg, "series": out, "init": init}
+    conf = json.loads(cfg.read_text()) if cfg.is_file() else {}
+    loop = conf.get("train", {}) if isinstance(conf.get("train"), dict) else {}
+    # the env step from which the actor learns (train.actor_warmup_env_steps: critics alone before it)
+    warm = int(loop.get("actor_warmup_env_steps", 0) or 0)
+    actor_from = int(loop.get("initial_random_steps", 0) or 0) + warm if warm else 0
+    return {"dir": arg, "series": out, "init": conf.get("init", ""), "actor_from": actor_from}
 
 
 def parse_run(item: str, parser) -> tuple[str, str]:
@@ -95,6 +99,8 @@ def plot(pre: dict, runs: dict, png: Path, title: str) -> None:
             if q:  # a fine-tuning run counts its env steps from 0
                 right.plot([p[0] for p in q], [p[1] for p in q], color=color, lw=1.5, label=label,
                            marker="o" if len(q) < 3 else None)
+                if run["actor_from"]:  # critic warm-up ends: the actor starts to learn
+                    right.axvline(run["actor_from"], color=color, ls=":", lw=1.2)
         left.set_ylabel(ylabel)
         for ax in (left, right):
             ax.grid(alpha=0.3)
@@ -116,6 +122,12 @@ def fmt(pts, i: int) -> str:
     return f"{pts[i][1]:.3g}" if pts else "-"
 
 
+def before(pts, step: int) -> str:
+    """The last value logged at or before env step `step` ("-" without a warm-up or such a row)."""
+    q = [v for s, v in pts if s <= step] if step else []
+    return f"{q[-1]:.3g}" if q else "-"
+
+
 @cli_main
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -135,8 +147,9 @@ def main(argv=None) -> int:
     lines = [f"# {a.title}", "", f"Command: `{pt.command_line()}`", "", f"Machine: {pt.machine_description()}. "
              "Nothing trained here: the curves are the runs' own metrics.jsonl (each run's page gives its machine).", "",
              "| run | directory | started from | env steps | wall time (s) | eval return first / last | "
-             "training return first / last | training episode length last | handle force last (N) |",
-             "|---|---|---|---:|---:|---|---|---:|---:|"]
+             "training return first / last | actor learns from (env step) | training episode length "
+             "then / last | handle force last (N) |",
+             "|---|---|---|---:|---:|---|---|---:|---:|---:|"]
     for label, run in {"pre-training": pre, **runs}.items():
         s = run["series"]
         steps = max((q[-1][0] for q in s.values() if q), default=0)
@@ -144,10 +157,14 @@ def main(argv=None) -> int:
         lines.append(f"| {label} | `{pt.repo_path(Path(run['dir']))}` | {run['init'] or '-'} | {steps:,} | {wall} | "
                      f"{fmt(s['eval_return'], 0)} / {fmt(s['eval_return'], -1)} | "
                      f"{fmt(s['train_episode_return'], 0)} / {fmt(s['train_episode_return'], -1)} | "
+                     f"{run['actor_from'] or 0:,} | {before(s['train_episode_length'], run['actor_from'])} / "
                      f"{fmt(s['train_episode_length'], -1)} | {fmt(s['handle_force'], -1)} |")
     lines += ["", "Evaluation return: each run's own periodic evaluation (its reward weights, its training "
               "perturbation, DR as trained; the residual's reward has the follow term on top, up to 0.3 per step); "
-              "training return and length: the episodes that ended in each logging period.", "",
+              "training return and length: the episodes that ended in each logging period. Actor learns from: "
+              "the env step where train.actor_warmup_env_steps (critics learning alone) ends, 0 without a "
+              "warm-up; a dotted line in the run's colour; episode length then = the last value logged by "
+              "that step.", "",
               "![curves](finetune_curves.png)", ""]
     pt.write_atomic(a.out_dir / "finetune_curves.md", "\n".join(lines))
     print(f"wrote {a.out_dir / 'finetune_curves.md'} and finetune_curves.png")

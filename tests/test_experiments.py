@@ -324,7 +324,18 @@ def test_finetune_curves_from_committed_runs(tmp_path):
     last = [json.loads(l) for l in (ft / "metrics.jsonl").read_text().splitlines()]
     ev = [row["eval_return"] for row in last if row.get("eval_return") is not None]
     assert rows[1][3] == f"{int(last[-1]['env_steps']):,}" and rows[1][5].endswith(f"/ {ev[-1]:.3g}")
+    assert rows[1][7] == "0" and rows[1][8].startswith("- / ")  # no critic warm-up in that run
     assert _png_ok(out / "finetune_curves.png")
+    # a run with train.actor_warmup_env_steps: where the actor starts, and its episode length then
+    warm = res / "finetune_cpu_walking_warmup_ft"
+    r = _script("finetune_curves.py", "--pretrain", res / "pretrain_gpu_h100_random_rsi", "--run", f"warm={warm}",
+                "--out-dir", tmp_path / "fw", timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    row = _rows((tmp_path / "fw" / "finetune_curves.md").read_text())[2]
+    wrows = [json.loads(l) for l in (warm / "metrics.jsonl").read_text().splitlines()]
+    lengths = [(w["env_steps"], w["train_episode_length"]) for w in wrows if w.get("train_episode_length") is not None]
+    then = [v for step, v in lengths if step <= 50000]
+    assert row[7] == "50,000" and row[8] == f"{then[-1]:.3g} / {lengths[-1][1]:.3g}"
     r = _script("finetune_curves.py", "--pretrain", tmp_path, "--run", f"reward={ft}", "--out-dir", tmp_path / "bad")
     assert r.returncode == 2 and r.stderr.startswith("error: ") and "metrics.jsonl" in r.stderr
     r = _script("finetune_curves.py", "--pretrain", pre, "--run", str(ft), "--out-dir", tmp_path / "bad")
