@@ -3,7 +3,8 @@
     python -m mjx_guidedog.train --stage finetune --init runs/pretrain-random-s0 [--classifier C.msgpack]
 
 Starts from the pre-trained actor, critics and normaliser (`--init`: a pretrain run directory;
-a bare policy bundle gives fresh critics) and keeps training them with REDQ on
+a bare policy bundle gives fresh critics, which train.actor_warmup_env_steps can train alone first:
+experiments/results/finetune_warmup/) and keeps training them with REDQ on
     r_fine = 0.45 r_pose + 0.04 r_vel + 0.2 r_ee + 0.15 r_root_pose + 0.1 r_root_vel
              + 0.05 r_f + 0.01 r_h
 (r_f: joint torques vs those just before a feedback force began, r_h: torso height vs before;

@@ -18,7 +18,8 @@ taken on to varied reference speeds or new forces. A run directory gives its act
 normaliser (agent.msgpack); a bare policy bundle gives the actor and normaliser, with fresh critics.
 The normaliser keeps its statistics (it stays frozen if it was). With a walking actor you will
 usually also want --set train.initial_random_steps=0 (no uniform-random warm-up transitions) and
---set env.episode.curriculum=false (full-length episodes from the start).
+--set env.episode.curriculum=false (full-length episodes from the start), and with fresh critics
+--set train.actor_warmup_env_steps=N (the critics learn alone first).
 """
 
 from __future__ import annotations
