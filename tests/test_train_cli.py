@@ -176,3 +176,29 @@ def test_init_starts_pretraining_from_an_earlier_run(tmp_path, smoke_run):
     bad = _run(["--workdir", str(tmp_path / "bad"), "--init", str(wd), "--set", "redq.actor_hidden=[16,16]"], timeout=180)
     assert bad.returncode == 2 and "actor_hidden" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "bad").exists()
+
+
+def test_run_dirs_from_before_a_new_config_key_still_resume(tmp_path):
+    """A saved config.json that lacks keys added to the code later (here init and
+    train.actor_warmup_env_steps) resumes as long as they are at their defaults; a changed value
+    and a key the code no longer has are still refused, by name."""
+    import dataclasses
+
+    from mjx_guidedog import config as config_lib
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog.stages import prepare_run_dir
+    from mjx_guidedog.stages.pretrain import PRESETS
+
+    cfg = PRESETS["smoke"]
+    old = config_lib.to_dict(cfg)
+    del old["init"], old["train"]["actor_warmup_env_steps"]
+    run = tmp_path / "old_run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(old))
+    assert prepare_run_dir(run, cfg, allow_config_change=False, write=False) is True
+    later = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, actor_warmup_env_steps=100))
+    with pytest.raises(GuidedogInputError, match="actor_warmup_env_steps"):
+        prepare_run_dir(run, later, allow_config_change=False, write=False)
+    (run / "config.json").write_text(json.dumps({**old, "retired_key": 1}))
+    with pytest.raises(GuidedogInputError, match="retired_key"):
+        prepare_run_dir(run, cfg, allow_config_change=False, write=False)

@@ -53,6 +53,10 @@ def prepare_run_dir(run_dir: Path, cfg, allow_config_change: bool, write: bool =
             old = json.loads(cfg_path.read_text())
         except json.JSONDecodeError:
             raise GuidedogInputError(cfg_path, "corrupt config.json in the workdir") from None
+        try:  # keys added to the code since that run take their defaults, so old runs still resume
+            old = config_lib.to_dict(config_lib.from_dict(type(cfg), old, str(cfg_path)))
+        except GuidedogInputError:
+            pass  # a key the code no longer has: compare as saved (the diff then names it)
         changes = config_lib.diff(old, config_lib.to_dict(cfg))
         if changes and not allow_config_change:
             shown = "; ".join(changes[:4]) + (f"; ... ({len(changes)} in all)" if len(changes) > 4 else "")
