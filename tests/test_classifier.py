@@ -100,6 +100,30 @@ def test_update_is_pure_and_composable(fitted):
     np.testing.assert_allclose(np.asarray(g[1]), 2.0)
 
 
+def test_cosine_schedule_decays_the_learning_rate_to_zero():
+    """decay_steps=3: the first updates move the head, the 4th (learning rate 0) leaves every
+    parameter as it was; with the constant rate the 4th still moves it. The stage's
+    train.lr_schedule takes only the two names."""
+    from mjx_guidedog.stages.classifier import TrainConfig
+
+    x, y = _toy()
+    batch = clf.Batch(x[:16], y[:16])
+    step = jax.jit(clf.update)
+    for decay, still_moves in ((3, False), (0, True)):
+        ts = clf.init(jax.random.PRNGKey(0), F, H, lr=1e-2, weight_decay=0.05, decay_steps=decay)
+        first = np.asarray(ts.params["head"]["kernel"])
+        for _ in range(3):
+            ts, _ = step(ts, batch)
+        third = jax.tree_util.tree_map(np.asarray, ts.params)
+        assert not np.allclose(third["head"]["kernel"], first)
+        ts, _ = step(ts, batch)
+        same = all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(third),
+                                                        jax.tree_util.tree_leaves(jax.tree_util.tree_map(np.asarray, ts.params))))
+        assert same != still_moves
+    assert TrainConfig(lr_schedule="cosine").validate() is None
+    assert "lr_schedule" in TrainConfig(lr_schedule="linear").validate()
+
+
 def test_fits_a_tiny_dataset(fitted, jfn):
     ts, x, y, loss0, norm0 = fitted
     _, _, loss, acc = jfn.evaluate(ts.params, x, y)

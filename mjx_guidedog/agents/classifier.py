@@ -157,16 +157,19 @@ def trainable_labels(params) -> dict:
             for k, v in params.items()}
 
 
-def make_optimizer(lr: float = 1e-3, grad_clip: float = 1.0, weight_decay: float = 0.0) -> optax.GradientTransformation:
-    """Global-norm clipping + AdamW on the LSTM and head; the normaliser frozen."""
-    adam = optax.chain(optax.clip_by_global_norm(grad_clip), optax.adamw(lr, weight_decay=weight_decay))
+def make_optimizer(lr: float = 1e-3, grad_clip: float = 1.0, weight_decay: float = 0.0,
+                   decay_steps: int = 0) -> optax.GradientTransformation:
+    """Global-norm clipping + AdamW on the LSTM and head; the normaliser frozen. decay_steps > 0:
+    the learning rate follows a cosine from lr to 0 over that many updates (constant otherwise)."""
+    rate = optax.cosine_decay_schedule(lr, decay_steps) if decay_steps > 0 else lr
+    adam = optax.chain(optax.clip_by_global_norm(grad_clip), optax.adamw(rate, weight_decay=weight_decay))
     return optax.multi_transform({"train": adam, "frozen": optax.set_to_zero()}, trainable_labels)
 
 
 def init(key, feature_dim: int, hidden: int = 64, mean=None, std=None, lr: float = 1e-3,
-         grad_clip: float = 1.0, weight_decay: float = 0.0) -> TrainState:
+         grad_clip: float = 1.0, weight_decay: float = 0.0, decay_steps: int = 0) -> TrainState:
     params = init_params(key, feature_dim, hidden, mean, std)
-    tx = make_optimizer(lr, grad_clip, weight_decay)
+    tx = make_optimizer(lr, grad_clip, weight_decay, decay_steps)
     return TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=tx.init(params), tx=tx)
 
 

@@ -63,6 +63,9 @@ class TrainConfig:
     updates: int = 4000  # AdamW steps of the main model
     batch_size: int = 256
     lr: float = 1e-3
+    # "cosine": the learning rate decays from lr to 0 over each model's updates (main model and
+    # sweep models alike); "constant" keeps lr throughout
+    lr_schedule: str = "constant"
     grad_clip: float = 1.0
     weight_decay: float = 0.05
     # Add the left-right mirror image of every training window (agents/classifier.mirror_features):
@@ -80,6 +83,8 @@ class TrainConfig:
             return "train.lr and train.grad_clip must be > 0, train.weight_decay >= 0"
         if any(w < 1 for w in self.window_lengths):
             return "train.window_lengths must be positive"
+        if self.lr_schedule not in ("constant", "cosine"):
+            return "train.lr_schedule must be constant or cosine"
         return None
 
 
@@ -219,7 +224,7 @@ def train_model(cfg: Config, train: dict, length: int, updates: int, run_dir: Pa
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), seed_fold)
     k_init, k_batches = jax.random.split(key)
     ts = clf.init(k_init, x.shape[-1], cfg.model.hidden, mean, std, cfg.train.lr, cfg.train.grad_clip,
-                  cfg.train.weight_decay)
+                  cfg.train.weight_decay, decay_steps=updates if cfg.train.lr_schedule == "cosine" else 0)
     mgr = ckpt.manager(run_dir) if run_dir is not None else None
     start = 0
     if mgr is not None and mgr.latest_step() is not None:
