@@ -115,9 +115,8 @@ def run(cfg: FinetuneConfig, run_dir: Path) -> int:
     hook = ClassifierHook.from_file(cfg.classifier) if cfg.classifier else None
     trainer = OffPolicyTrainer(cfg.env, cfg.redq, cfg.train,
                                classifier=(hook.params, {"window": hook.window, "features": list(hook.features)}) if hook else None)
-    agent_state, norm = pretrained.widen(pre, trainer.obs_dim, trainer.agent, jax.random.PRNGKey(cfg.seed + 1))
     meta = policy_meta("finetune", cfg.env, cfg.redq, trainer.obs_dim, trainer.act_dim)
-    rc = train(trainer, run_dir, cfg.seed, meta, init_state=lambda k: trainer.init(k, agent_state, norm),
+    rc = train(trainer, run_dir, cfg.seed, meta, init_state=pretrained.start_state(pre, trainer, cfg.seed),
                desc="finetune")
     if rc == 0 and cfg.follow_episodes > 0 and distributed.is_primary():  # process 0 of several writes it
         write_follow_report(cfg, run_dir, pre, hook)

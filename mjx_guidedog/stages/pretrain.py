@@ -27,8 +27,6 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import jax
-
 from ..agents.redq import REDQConfig
 from ..env import EnvConfig, EpisodeConfig, PerturbConfig, RandomizationConfig
 from . import backend_is_accelerator, pretrained
@@ -114,11 +112,7 @@ def check_inputs(cfg: PretrainConfig) -> None:
 
 def initial_state(cfg: PretrainConfig, trainer: OffPolicyTrainer):
     """The train loop's init_state: None (fresh networks) or one that starts from cfg.init."""
-    if not cfg.init:
-        return None
-    agent_state, norm = pretrained.widen(pretrained.load(cfg.init), trainer.obs_dim, trainer.agent,
-                                         jax.random.PRNGKey(cfg.seed + 1))
-    return lambda key: trainer.init(key, agent_state, norm)
+    return pretrained.start_state(pretrained.load(cfg.init), trainer, cfg.seed) if cfg.init else None
 
 
 def default_run_name(cfg: PretrainConfig) -> str:

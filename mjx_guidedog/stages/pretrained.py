@@ -109,3 +109,10 @@ def widen(pre: Pretrained, new_obs_dim: int, agent: REDQ, key) -> tuple[REDQStat
     norm = nz.NormState(mean=jnp.concatenate([pre.norm.mean, jnp.zeros(extra)]),
                         var=jnp.concatenate([pre.norm.var, jnp.ones(extra)]), count=pre.norm.count)
     return st, norm
+
+
+def start_state(pre: Pretrained, trainer, seed: int):
+    """The train loop's init_state for an OffPolicyTrainer that starts from `pre` (widened to the
+    trainer's observations; fresh parts drawn from seed + 1)."""
+    agent_state, norm = widen(pre, trainer.obs_dim, trainer.agent, jax.random.PRNGKey(seed + 1))
+    return lambda key: trainer.init(key, agent_state, norm)
