@@ -247,8 +247,10 @@ def main(argv=None) -> int:
     else:
         if args.heads < 2:
             raise GuidedogInputError("--heads", "must be >= 2 (the target uses 2 heads)")
-        if args.critic_dtype not in ("float32", "bfloat16"):
-            raise GuidedogInputError("--critic-dtype", f"must be float32 or bfloat16, not {args.critic_dtype!r}")
+        from .agents.redq import CRITIC_DTYPES
+
+        if args.critic_dtype not in CRITIC_DTYPES:
+            raise GuidedogInputError("--critic-dtype", f"must be one of {', '.join(CRITIC_DTYPES)}, not {args.critic_dtype!r}")
         table = redq_table(bench_redq(_ints("--batches", args.batches), args.heads,
                                       critic_dtype=args.critic_dtype), dev)
     cmd = "python -m mjx_guidedog.bench " + " ".join(argv if argv is not None else sys.argv[1:])

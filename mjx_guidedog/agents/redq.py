@@ -27,6 +27,9 @@ from . import networks as nets
 from .replay import Transition
 
 
+CRITIC_DTYPES = ("float32", "bfloat16")  # REDQConfig.critic_dtype's choices
+
+
 @dataclasses.dataclass(frozen=True)
 class REDQConfig:
     variant: Literal["redq", "ft"] = "redq"
@@ -61,8 +64,8 @@ class REDQConfig:
             return "redq.batch_size and redq.critic_updates_per_actor_update must be >= 1"
         if not 0 < self.gamma < 1 or not 0 < self.tau <= 1:
             return "redq.gamma must be in (0, 1) and redq.tau in (0, 1]"
-        if self.critic_dtype not in ("float32", "bfloat16"):
-            return "redq.critic_dtype must be float32 or bfloat16"
+        if self.critic_dtype not in CRITIC_DTYPES:
+            return f"redq.critic_dtype must be one of {', '.join(CRITIC_DTYPES)}"
         return None
 
 
