@@ -205,7 +205,7 @@ def main(argv=None):
         "| step | seconds |",
         "|---|---|",
     ]
-    names = {"data": "datasets (rollouts incl. compiles)", "main_model": f"main model ({res['config']['train']['updates']} updates)",
+    names = {"data": "datasets (rollouts incl. compiles)", "main_model": f"main model ({res.get('train_info', {}).get('updates', res['config']['train']['updates'])} updates)",
              "sweep": "window-length sweep", "total": "total"}
     for k, v in res["timing_s"].items():
         lines.append(f"| {names.get(k, k)} | {v} |")

@@ -529,3 +529,30 @@ def test_init_policy_drives_the_collection():
     narrow = types.SimpleNamespace(observation_size=env.observation_size + 1)
     with pytest.raises(GuidedogInputError, match="observations"):
         cd.policy_controller(str(POLICY), narrow)
+
+
+def test_max_wall_s_stops_the_main_model_and_a_rerun_resumes(built, tmp_path):
+    """train.max_wall_s (seconds since the stage began): a budget already spent when training
+    starts stops the main model after its first chunk (log_every updates); the stage still
+    evaluates, checkpoints that step and records it; a rerun without the cap resumes to the end."""
+    from mjx_guidedog import checkpoint as ckpt
+    from mjx_guidedog.stages import classifier as stage
+
+    base = stage.PRESETS["smoke"]
+    base = dataclasses.replace(base, data=dataclasses.replace(base.data, train_file=str(built[2]),
+                                                              test_file=str(built[5])))
+    capped = dataclasses.replace(base, train=dataclasses.replace(base.train, max_wall_s=1e-6))
+    assert capped.train.validate() is None
+    assert stage.run(capped, tmp_path, progress=False) == 0
+    n, total = base.train.log_every, base.train.updates
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["train_info"]["updates"] == n < total and res["train_info"]["stopped_by_max_wall_s"]
+    assert ckpt.manager(tmp_path).latest_step() == n
+    final = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()][-1]
+    assert final["step"] == n and 0.0 <= final["test/accuracy"] <= 1.0
+    assert stage.run(base, tmp_path, progress=False) == 0
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert res["train_info"]["resumed_from"] == n and res["train_info"]["updates"] == total
+    assert not res["train_info"]["stopped_by_max_wall_s"]
+    assert "max_wall_s" in dataclasses.replace(base.train, max_wall_s=-1.0).validate()
+    assert "cosine" in dataclasses.replace(capped.train, lr_schedule="cosine").validate()

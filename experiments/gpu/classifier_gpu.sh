@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # One device call: the classifier stage's gpu preset (8192 envs collecting 960k windows, 40k LSTM
 # updates: 553 s on an H200 with --set train.sweep_updates=0 in SETS, which a 10-minute call needs;
-# --set train.window_lengths=[64] also drops ~40 s of baseline sweep),
+# --set train.window_lengths=[64] also drops ~40 s of baseline sweep; for an untried model size
+# add --set train.max_wall_s=S, which stops the main model S s after the stage began and still
+# leaves evaluation and export ~2 minutes),
 # the robot driven by the committed pre-trained H100 policy (--init), then the results page.
 # Everything in one tarball under $OUT; whatever exists is packed if the stage runs out of time.
 set -u

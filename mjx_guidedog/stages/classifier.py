@@ -75,6 +75,14 @@ class TrainConfig:
     ckpt_every: int = 1000
     window_lengths: tuple[int, ...] = (8, 16, 24, 32, 48)  # sweep (each <= data.window)
     sweep_updates: int = 1500
+    # The main model stops training once this many seconds have passed since the stage started
+    # (data collection included; checked after each log_every chunk), then the stage evaluates and
+    # saves as usual. Why: a device call has a hard 10-minute limit, and both the rollouts' time and
+    # an untried model size's update rate vary by card. Evaluation, baselines and the sweep still
+    # follow (about 2 minutes at the gpu preset's data size). The updates actually made go to
+    # results.json (train_info); a rerun with the same workdir and another cap (or none, with
+    # --allow-config-change) resumes towards train.updates. 0 = off. The sweep models are not capped.
+    max_wall_s: float = 0.0
 
     def validate(self):
         if min(self.updates, self.batch_size, self.log_every, self.ckpt_every) < 1 or self.sweep_updates < 0:
@@ -85,6 +93,10 @@ class TrainConfig:
             return "train.window_lengths must be positive"
         if self.lr_schedule not in ("constant", "cosine"):
             return "train.lr_schedule must be constant or cosine"
+        if self.max_wall_s < 0:
+            return "train.max_wall_s must be >= 0 (0 = no limit)"
+        if self.max_wall_s and self.lr_schedule == "cosine":
+            return "train.max_wall_s with lr_schedule=cosine would stop before the rate has decayed: use one"
         return None
 
 
@@ -212,8 +224,10 @@ def _norm_stats(windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def train_model(cfg: Config, train: dict, length: int, updates: int, run_dir: Path | None = None,
-                logger: MetricsLogger | None = None, progress: bool = True, seed_fold: int = 0):
-    """Train one model on the last `length` steps; with run_dir: orbax checkpoints + resume."""
+                logger: MetricsLogger | None = None, progress: bool = True, seed_fold: int = 0,
+                deadline: float | None = None):
+    """Train one model on the last `length` steps; with run_dir: orbax checkpoints + resume. With a
+    deadline (a time.time() value) it stops after the first chunk that ends past it (checkpointed)."""
     from ..progress import Progress
 
     x, y = _last(train["windows"], length), train["labels"].astype(np.int32)
@@ -238,8 +252,8 @@ def train_model(cfg: Config, train: dict, length: int, updates: int, run_dir: Pa
         start = int(state["step"])
     xd, yd = jnp.asarray(x), jnp.asarray(y)
     bar = Progress(updates, unit="updates", desc=f"classifier L={length}", initial=start) if progress else None
-    t0, done = time.time(), start
-    while done < updates:
+    t0, done, out_of_time = time.time(), start, False
+    while done < updates and not out_of_time:
         n = min(cfg.train.log_every, updates - done)
         ts, m = clf.train_updates_jit(ts, xd, yd, jax.random.fold_in(k_batches, done), num_updates=n,
                                       batch_size=cfg.train.batch_size)
@@ -250,13 +264,15 @@ def train_model(cfg: Config, train: dict, length: int, updates: int, run_dir: Pa
                                 "updates_per_s": (done - start) / max(time.time() - t0, 1e-9)})
         if bar:
             bar.update(n, loss=loss, acc=acc)
-        if mgr is not None and (done % cfg.train.ckpt_every == 0 or done == updates):
+        out_of_time = deadline is not None and time.time() >= deadline
+        if mgr is not None and (done % cfg.train.ckpt_every == 0 or done == updates or out_of_time):
             ckpt.save(mgr, done, {"params": ts.params, "opt_state": _flat(ts.opt_state),
                                   "step": np.asarray(done, np.int32)},
                       {"step": done, "wall_s": time.time() - t0, "window": length})
     if bar:
         bar.close()
-    return ts, {"train_s": time.time() - t0, "updates": updates, "resumed_from": start}
+    return ts, {"train_s": time.time() - t0, "updates": done, "planned_updates": updates, "resumed_from": start,
+                "stopped_by_max_wall_s": done < updates}
 
 
 def _flat(tree) -> dict:
@@ -390,7 +406,8 @@ def run(cfg: Config, run_dir: Path, progress: bool = True) -> int:
     logger = MetricsLogger(run_dir, resume_step=ckpt.manager(run_dir).latest_step() if resume else None)
     try:
         L = cfg.model.window
-        ts, info = train_model(cfg, train, L, cfg.train.updates, run_dir, logger, progress)
+        ts, info = train_model(cfg, train, L, cfg.train.updates, run_dir, logger, progress,
+                               deadline=t_start + cfg.train.max_wall_s if cfg.train.max_wall_s else None)
         res = {"window": L, "lstm": {s: evaluate(ts.params, d, L) for s, d in sets.items()},
                "baseline": baselines(train, test, L)}
         final = {f"{s}/{k}": res["lstm"][s][k] for s in sets for k in ("accuracy", "precision", "recall", "f1")}
@@ -405,8 +422,8 @@ def run(cfg: Config, run_dir: Path, progress: bool = True) -> int:
         from ..metrics import read_jsonl
 
         rows = read_jsonl(logger.path) if logger.path.exists() else []
-        if not any(r.get("step") == cfg.train.updates and "test/accuracy" in r for r in rows):
-            logger.write(cfg.train.updates, final)  # once (a rerun of a finished run repeats nothing)
+        if not any(r.get("step") == info["updates"] and "test/accuracy" in r for r in rows):
+            logger.write(info["updates"], final)  # once (a rerun of a finished run repeats nothing)
     finally:
         logger.close()
     ctrl_dt = train["header"]["ctrl_dt"]
