@@ -556,3 +556,16 @@ def test_max_wall_s_stops_the_main_model_and_a_rerun_resumes(built, tmp_path):
     assert not res["train_info"]["stopped_by_max_wall_s"]
     assert "max_wall_s" in dataclasses.replace(base.train, max_wall_s=-1.0).validate()
     assert "cosine" in dataclasses.replace(capped.train, lr_schedule="cosine").validate()
+
+
+def test_norm_stats_in_chunks_equal_the_whole_array():
+    from mjx_guidedog.stages.classifier import _norm_stats
+
+    rng = np.random.default_rng(3)
+    w = (rng.normal(0, 1, (37, 9, 5)) * [1, 10, 100, 0.1, 1] + [0, 5, -50, 1e3, 0]).astype(np.float32)
+    flat = w.reshape(-1, 5).astype(np.float64)
+    for rows in (1, 7, 333, 1 << 20):  # chunks that split windows, one that holds everything
+        mean, std = _norm_stats(w, chunk_rows=rows)
+        assert mean.dtype == std.dtype == np.float32
+        np.testing.assert_allclose(mean, flat.mean(0), rtol=1e-6)
+        np.testing.assert_allclose(std, flat.std(0), rtol=1e-5)

@@ -218,9 +218,21 @@ def _last(windows: np.ndarray, length: int) -> np.ndarray:
     return np.ascontiguousarray(windows[:, -length:])
 
 
-def _norm_stats(windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    flat = windows.reshape(-1, windows.shape[-1]).astype(np.float64)
-    return flat.mean(0).astype(np.float32), flat.std(0).astype(np.float32)
+def _norm_stats(windows: np.ndarray, chunk_rows: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature mean and std over every step of every window, accumulated in float64 one chunk
+    of rows at a time (two passes: the mean, then squared deviations from it). Why chunks: the gpu
+    preset's 1.92 M mirrored windows x 64 steps as one float64 copy would be ~33 GB of host memory
+    on top of the data itself."""
+    flat = windows.reshape(-1, windows.shape[-1])
+    n = max(len(flat), 1)
+    total = np.zeros(flat.shape[-1], np.float64)
+    for i in range(0, len(flat), chunk_rows):
+        total += flat[i:i + chunk_rows].sum(0, dtype=np.float64)
+    mean = total / n
+    sq = np.zeros_like(mean)
+    for i in range(0, len(flat), chunk_rows):
+        sq += np.square(flat[i:i + chunk_rows].astype(np.float64) - mean).sum(0)
+    return mean.astype(np.float32), np.sqrt(sq / n).astype(np.float32)
 
 
 def train_model(cfg: Config, train: dict, length: int, updates: int, run_dir: Path | None = None,
