@@ -10,7 +10,8 @@
 2. Main model: an LSTM over the last `model.window` steps of each window (agents/classifier.py),
    trained on the windows and their left-right mirror images (`train.mirror`), `train.updates`
    AdamW steps in lax.scan chunks, orbax checkpoints every `train.ckpt_every` updates (a rerun
-   with the same workdir resumes), metrics to metrics.jsonl / TensorBoard.
+   with the same workdir resumes), metrics to metrics.jsonl / TensorBoard. `train.max_wall_s`
+   stops it at a deadline (seconds since the stage began) and carries on with the rest.
 3. Evaluation per split (accuracy, precision, recall, F1, per-kind accuracy), confusion matrix
    PNG, and the magnitude-only baseline: a threshold on a torque-deviation norm chosen on the
    training set (agents/classifier.deviation_scores), evaluated the same way.
