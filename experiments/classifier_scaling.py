@@ -5,8 +5,10 @@
 Each argument is a classifier run directory or its results.json (experiments/results/*/ hold
 the committed ones). Writes DIR/scaling.md (a table: training env steps, windows, accuracy on the
 train / seen / held-out sets, per-kind held-out accuracy) and DIR/scaling.png (accuracy vs
-training env steps, log scale). Runs should differ only in how much they collected; the table
-prints each run's data settings so that is checked by eye.
+training env steps, log scale). Runs should differ only in how much they collected, or, at
+the same data, in the model: the table prints each run's data and model settings (LSTM units,
+batch, updates made) so that is checked by eye, and the plot labels each held-out point with its
+LSTM width.
 """
 
 from __future__ import annotations
@@ -40,7 +42,10 @@ def load(arg: str) -> dict:
         point = {"path": str(path), "env_steps": int(h["env_steps"]), "windows": sum(h["counts"].values()),
                  "acc": {s: res["lstm"][s]["accuracy"] for s in SETS if s in res["lstm"]},
                  "per_kind": res["lstm"]["test"]["per_kind_accuracy"],
-                 "data": {k: res["config"]["data"][k] for k in ("num_envs", "train_windows", "max_chunks", "window")}}
+                 "data": {k: res["config"]["data"][k] for k in ("num_envs", "train_windows", "max_chunks", "window")},
+                 # updates made (train.max_wall_s may stop a run early); older results lack train_info
+                 "model": {"hidden": res["config"]["model"]["hidden"], "batch": res["config"]["train"]["batch_size"],
+                           "updates": res.get("train_info", {}).get("updates", res["config"]["train"]["updates"])}}
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise GuidedogInputError(path, f"not a classifier results.json ({type(e).__name__}: {e})") from None
     return point
@@ -57,12 +62,14 @@ def main(argv=None) -> int:
     lines = ["# Classifier accuracy vs rollout data", "",
              "`" + shlex.join(["python", "experiments/classifier_scaling.py", *args.runs, "--out", str(args.out)]) + "`", "",
              "| train env steps | train windows | train | seen | held-out | " + " | ".join(f"held-out {k}" for k in kinds)
-             + " | data settings | results |",
-             "|---|---|---|---|---|" + "---|" * len(kinds) + "---|---|"]
+             + " | data settings | model | results |",
+             "|---|---|---|---|---|" + "---|" * len(kinds) + "---|---|---|"]
     for q in points:
         lines.append(f"| {q['env_steps']:,} | {q['windows']:,} | " + " | ".join(_pct(q["acc"].get(s)) for s in SETS)
                      + " | " + " | ".join(_pct(q["per_kind"].get(k)) for k in kinds)
-                     + " | " + ", ".join(f"{k} {v}" for k, v in q["data"].items()) + f" | `{q['path']}` |")
+                     + " | " + ", ".join(f"{k} {v}" for k, v in q["data"].items())
+                     + f" | {q['model']['hidden']} units, batch {q['model']['batch']}, {q['model']['updates']:,} updates"
+                     + f" | `{q['path']}` |")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -73,6 +80,10 @@ def main(argv=None) -> int:
         xs = [q["env_steps"] for q in points if s in q["acc"]]
         ax.plot(xs, [100 * q["acc"][s] for q in points if s in q["acc"]], style,
                 label={"seen": "seen people, new rollouts", "test": "held-out people"}.get(s, s))
+    for q in points:  # runs at the same data differ in the model: say which is which
+        if "test" in q["acc"]:
+            ax.annotate(f"{q['model']['hidden']}u", (q["env_steps"], 100 * q["acc"]["test"]), fontsize=7,
+                        textcoords="offset points", xytext=(4, -10))
     ax.set_xscale("log", base=2)
     ax.set_xlabel("training env steps (control steps x envs)")
     ax.set_ylabel("accuracy (%)")

@@ -356,6 +356,8 @@ def test_classifier_scaling_table_and_plot(tmp_path):
     want = json.loads((runs[0] / "results.json").read_text())["lstm"]
     assert rows[1][2:5] == [f"{100 * want[s]['accuracy']:.2f}%" for s in ("train", "seen", "test")]
     assert rows[0][3] == "-"  # no seen set in that run
+    cfg = json.loads((runs[0] / "results.json").read_text())["config"]
+    assert rows[1][-2].startswith(f"{cfg['model']['hidden']} units, batch {cfg['train']['batch_size']}, ")
     assert _png_ok(tmp_path / "s" / "scaling.png")
     r = _script("classifier_scaling.py", tmp_path, "--out", tmp_path / "bad", timeout=300)
     assert r.returncode == 2 and r.stderr.startswith("error: ") and not (tmp_path / "bad").exists()
