@@ -84,6 +84,7 @@ def main(argv=None) -> int:
         if "test" in q["acc"]:
             ax.annotate(f"{q['model']['hidden']}u", (q["env_steps"], 100 * q["acc"]["test"]), fontsize=7,
                         textcoords="offset points", xytext=(4, -10))
+    ax.axhline(98.0, color="r", lw=0.8, alpha=0.5, label="paper / issue target 98%")
     ax.set_xscale("log", base=2)
     ax.set_xlabel("training env steps (control steps x envs)")
     ax.set_ylabel("accuracy (%)")

@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
-# One device call: the classifier stage's gpu preset (8192 envs collecting 960k windows, 40k LSTM
-# updates: 553 s on an H200 with --set train.sweep_updates=0 in SETS, which a 10-minute call needs;
-# --set train.window_lengths=[64] also drops ~40 s of baseline sweep; for an untried model size
-# add --set train.max_wall_s=S, which stops the main model S s after the stage began and still
-# leaves evaluation and export ~2 minutes),
-# the robot driven by the committed pre-trained H100 policy (--init), then the results page.
-# Everything in one tarball under $OUT; whatever exists is packed if the stage runs out of time.
+# One device call: the classifier stage's gpu preset (8192 envs collecting 960k windows, then a
+# 256-unit LSTM for 41k updates at batch 2048: about 12 minutes on an H200, more than one call) and
+# the robot driven by the committed pre-trained H100 policy (--init); everything in one tarball
+# under $OUT, whatever exists is packed if the stage runs out of time.
+# To fit the 10-minute limit put --set train.sweep_updates=0 --set train.window_lengths=[64] and
+# --set train.max_wall_s=390 in SETS: the main model stops 390 s after the stage began (the rest
+# takes ~40 s), checkpointed. A second call while the machine is still warm, with
+# SETS="--allow-config-change ... --set train.max_wall_s=335" and LIMIT=415, reads the datasets
+# back from /tmp and resumes the model (experiments/results/classifier_gpu_h200_hidden256/README.md
+# has both calls, 443 s + 386 s).
 set -u
 source experiments/gpu/setup.sh
 POLICY=${POLICY:-experiments/results/pretrain_gpu_h100_both_rsi/policy.msgpack}

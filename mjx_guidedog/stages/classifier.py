@@ -117,18 +117,20 @@ _SMOKE_DATA = cd.DataConfig(window=16, label_steps=4, conditions=("both",), num_
                             max_chunks=4, train_windows=256, test_windows=128, min_overlap=0.0)
 PRESETS = {
     "cpu": Config(preset="cpu"),  # about 20 minutes on the 2-core dev machine
-    # gpu: joint velocities and IMU beside the torques, 64-step (2.1 s) windows, 128 units, 960 000
-    # training windows from 27 M env steps of 8192 envs (~7 GB of float32 windows in host and GPU
-    # memory), and a seen set: 97.6% on held-out people in 553 s on one H200 without the LSTM
-    # window sweep (experiments/results/classifier_gpu_h200_8x_rollouts/); with a quarter of the
-    # rollouts 96.4% (classifier_gpu_h100_2x_rollouts/), with an eighth 95.0%
-    # (classifier_gpu_h100_features/), torque only 86.5% (classifier_gpu_h100/)
+    # gpu: joint velocities and IMU beside the torques, 64-step (2.1 s) windows, 256 units at batch
+    # 2048 for 41 000 updates, 960 000 training windows from 27 M env steps of 8192 envs (~7 GB of
+    # float32 windows in host and GPU memory), and a seen set: 98.02% on held-out people, about 12
+    # minutes on one H200 without the LSTM window sweep (run as two device calls:
+    # experiments/results/classifier_gpu_h200_hidden256/). With 128 units at batch 1024, 40 000
+    # updates, 97.6% (classifier_gpu_h200_8x_rollouts/); with a quarter of the rollouts 96.4%
+    # (classifier_gpu_h100_2x_rollouts/), with an eighth 95.0% (classifier_gpu_h100_features/),
+    # torque only 86.5% (classifier_gpu_h100/)
     "gpu": Config(preset="gpu",
                   data=cd.DataConfig(num_envs=8192, chunk_steps=300, train_windows=960000, test_windows=20000,
                                      seen_windows=20000, window=64, max_chunks=30,
                                      features=("torque", "joint_vel", "imu")),
-                  model=ModelConfig(hidden=128, window=64),
-                  train=TrainConfig(updates=40000, batch_size=1024, log_every=500, ckpt_every=5000,
+                  model=ModelConfig(hidden=256, window=64),
+                  train=TrainConfig(updates=41000, batch_size=2048, log_every=500, ckpt_every=5000,
                                     window_lengths=(16, 32, 48, 64), sweep_updates=3000)),
     "smoke": Config(preset="smoke", data=_SMOKE_DATA, model=ModelConfig(hidden=16, window=16),
                     train=TrainConfig(updates=60, batch_size=64, log_every=20, ckpt_every=30,
