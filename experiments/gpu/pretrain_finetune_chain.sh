@@ -16,7 +16,7 @@ MODE=${MODE:-start}
 VARIANT=${VARIANT:-random}
 SEED=${SEED:-0}
 PRESET=${PRESET:-gpu}
-CLS=${CLS:-experiments/results/classifier_gpu_h200_8x_rollouts/classifier.msgpack}
+CLS=${CLS:-experiments/results/classifier_gpu_h200_hidden256/classifier.msgpack}
 CHAIN=${CHAIN:-/tmp/chain}
 if [ "$MODE" = start ]; then
   rm -rf $CHAIN && mkdir -p $CHAIN
