@@ -80,7 +80,8 @@ class TrainConfig:
     # (data collection included; checked after each log_every chunk), then the stage evaluates and
     # saves as usual. Why: a device call has a hard 10-minute limit, and both the rollouts' time and
     # an untried model size's update rate vary by card. Evaluation, baselines and the sweep still
-    # follow (about 2 minutes at the gpu preset's data size). The updates actually made go to
+    # follow (about 40 s at the gpu preset's data size with train.sweep_updates=0, measured on an
+    # H200; each sweep LSTM adds its own training). The updates actually made go to
     # results.json (train_info); a rerun with the same workdir and another cap (or none, with
     # --allow-config-change) resumes towards train.updates. 0 = off. The sweep models are not capped.
     max_wall_s: float = 0.0
