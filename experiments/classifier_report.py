@@ -26,6 +26,12 @@ def _pct(x):
     return "-" if x is None else f"{100 * x:.2f}%"
 
 
+def updates_made(res: dict) -> int:
+    """The main model's updates actually made (train.max_wall_s may stop it before
+    train.updates); results.json files from before train_info existed have only the config's."""
+    return res.get("train_info", {}).get("updates", res["config"]["train"]["updates"])
+
+
 def _people(slots: list[str]) -> str:
     ids = list(dict.fromkeys(slots))
     return ", ".join(ids) if len(ids) <= 10 else f"{', '.join(ids[:8])}, ... {ids[-1]} ({len(ids)} people)"
@@ -205,7 +211,7 @@ def main(argv=None):
         "| step | seconds |",
         "|---|---|",
     ]
-    names = {"data": "datasets (rollouts incl. compiles)", "main_model": f"main model ({res.get('train_info', {}).get('updates', res['config']['train']['updates'])} updates)",
+    names = {"data": "datasets (rollouts incl. compiles)", "main_model": f"main model ({updates_made(res)} updates)",
              "sweep": "window-length sweep", "total": "total"}
     for k, v in res["timing_s"].items():
         lines.append(f"| {names.get(k, k)} | {v} |")

@@ -25,7 +25,7 @@ sys.path.insert(0, str(HERE.parent))
 from mjx_guidedog.errors import GuidedogInputError, cli_main  # noqa: E402
 from mjx_guidedog.metrics import save_figure  # noqa: E402
 
-from classifier_report import _pct  # noqa: E402  (experiments/ is this script's folder)
+from classifier_report import _pct, updates_made  # noqa: E402  (experiments/ is this script's folder)
 
 SETS = ("train", "seen", "test")
 
@@ -43,9 +43,8 @@ def load(arg: str) -> dict:
                  "acc": {s: res["lstm"][s]["accuracy"] for s in SETS if s in res["lstm"]},
                  "per_kind": res["lstm"]["test"]["per_kind_accuracy"],
                  "data": {k: res["config"]["data"][k] for k in ("num_envs", "train_windows", "max_chunks", "window")},
-                 # updates made (train.max_wall_s may stop a run early); older results lack train_info
                  "model": {"hidden": res["config"]["model"]["hidden"], "batch": res["config"]["train"]["batch_size"],
-                           "updates": res.get("train_info", {}).get("updates", res["config"]["train"]["updates"])}}
+                           "updates": updates_made(res)}}
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise GuidedogInputError(path, f"not a classifier results.json ({type(e).__name__}: {e})") from None
     return point
