@@ -51,8 +51,39 @@ def test_widened_policy_acts_like_the_pretrained_one(base_policy):
     for extra in (0.0, 0.9):  # whatever the classifier says, the widened net starts unchanged
         a1 = agent.act(st.actor, nz.normalize(norm, jnp.concatenate([obs, jnp.full((5, 1), extra)], 1)))
         np.testing.assert_allclose(a0, a1, atol=1e-6)
+        # redq.anchor_weight anchors to the pre-trained (widened) actor, not to a fresh one
+        np.testing.assert_allclose(a0, agent.act(st.actor_anchor, nz.normalize(
+            norm, jnp.concatenate([obs, jnp.full((5, 1), extra)], 1))), atol=1e-6)
     with pytest.raises(Exception, match="hidden layers"):
         pretrained.widen(pre, 161, REDQ(REDQConfig(actor_hidden=(64, 64)), 161, 12), jax.random.PRNGKey(1))
+
+
+def test_a_run_directory_loads_with_its_anchor_and_from_before_the_anchor(tmp_path, base_policy):
+    """--init RUN_DIR reads agent.msgpack; one saved before REDQState had actor_anchor (its last
+    field) still loads, anchored to its saved actor; a file of another structure is refused."""
+    import shutil
+
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog.stages import pretrain, pretrained
+
+    cfg = pretrain.PRESETS["smoke"]
+    agent = REDQ(cfg.redq, 160, 12)
+    st = agent.init(jax.random.PRNGKey(3))
+    st = st.replace(actor=jax.tree_util.tree_map(lambda x: x + 1.0, st.actor))  # trained: actor != anchor
+    norm = nz.init(160)
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(base_policy, run / "policy.msgpack")
+    (run / "config.json").write_text(json.dumps(config_lib.to_dict(cfg)))
+    leaves = lambda t: jax.tree_util.tree_leaves(t)
+    for saved, anchor in ((st, st.actor_anchor), (st.replace(actor_anchor=None), st.actor)):
+        checkpoint.save_tree(run / "agent.msgpack", {"agent": saved, "norm": norm}, {})
+        pre = pretrained.load(run)
+        assert all(np.array_equal(a, b) for a, b in zip(leaves(pre.agent.actor_anchor), leaves(anchor)))
+        assert all(np.array_equal(a, b) for a, b in zip(leaves(pre.agent.critic), leaves(st.critic)))
+    checkpoint.save_tree(run / "agent.msgpack", {"agent": st.critic, "norm": norm}, {})
+    with pytest.raises(GuidedogInputError, match="arrays, the expected structure"):
+        pretrained.load(run)
 
 
 @pytest.fixture(scope="module")

@@ -83,13 +83,50 @@ def test_critic_and_actor_losses_by_hand(tiny):
     expect = np.mean([(v - np.asarray(y)) ** 2 for v in values])
     assert float(loss) == pytest.approx(expect, rel=1e-5)
     key = jax.random.PRNGKey(3)
-    a_loss, logp = agent.actor_loss(st.actor, st.critic, st.log_alpha, batch.obs, key)
+    a_loss, (logp, _) = agent.actor_loss(st.actor, st.critic, st.log_alpha, batch.obs, key)
     a, _ = nets.sample_action(agent.actor_net, st.actor, batch.obs, key)
     log_std = nets.LOG_STD_MIN + 0.5 * (nets.LOG_STD_MAX - nets.LOG_STD_MIN)
     lp = _logp_by_hand(a, log_std)
     np.testing.assert_allclose(logp, lp, rtol=1e-4, atol=1e-4)
     # REDQ proper: alpha log pi minus the MEAN over all heads (2.5 here)
     assert float(a_loss) == pytest.approx(np.mean(0.2 * lp - 2.5), rel=1e-4, abs=1e-4)
+
+
+def test_anchor_term_by_hand_and_the_anchor_stays_frozen(tiny):
+    """anchor_weight w adds w * mean_B ||tanh(mu) - tanh(mu_anchor)||^2 to the actor loss; an update
+    moves the actor, never the anchor, and logs the distance it pulled against."""
+    agent, st, batch, _ = tiny
+    w = 3.0
+    anch = REDQ(REDQConfig(**{**agent.cfg.__dict__, "anchor_weight": w}), OBS, ACT)
+    other = agent.init(jax.random.PRNGKey(11)).actor  # an anchor whose actions differ from tanh(0)
+    key = jax.random.PRNGKey(3)
+    plain, _ = agent.actor_loss(st.actor, st.critic, st.log_alpha, batch.obs, key, other)
+    with_w, (_, dist) = anch.actor_loss(st.actor, st.critic, st.log_alpha, batch.obs, key, other)
+    a_anchor = np.tanh(np.asarray(nets.Actor((8, 8), ACT).apply(other, batch.obs)[0], np.float64))
+    by_hand = np.sum(a_anchor ** 2, -1)  # the actor's own action is tanh(0) = 0
+    np.testing.assert_allclose(dist, by_hand, rtol=1e-5, atol=1e-7)
+    assert float(with_w) == pytest.approx(float(plain) + w * by_hand.mean(), rel=1e-5, abs=1e-6)
+    assert by_hand.mean() > 1e-4  # the check above is not 0 = 0
+    # the initial state anchors to its own actor; an update leaves the anchor where it was
+    fresh = anch.init(jax.random.PRNGKey(5))
+    leaves = lambda t: jax.tree_util.tree_leaves(t)
+    assert all(np.array_equal(a, b) for a, b in zip(leaves(fresh.actor_anchor), leaves(fresh.actor)))
+    new, m = jax.jit(lambda s: anch.update(s, lambda k: batch, jax.random.PRNGKey(4), 2))(fresh)
+    assert all(np.array_equal(a, b) for a, b in zip(leaves(new.actor_anchor), leaves(fresh.actor_anchor)))
+    assert not all(np.array_equal(a, b) for a, b in zip(leaves(new.actor), leaves(fresh.actor)))
+    assert float(m["anchor_dist"]) >= 0.0
+
+
+def test_anchor_pulls_the_actor_back(tiny):
+    """With flat critics (every head constant) the only actor gradient besides the entropy term is
+    the anchor's: FT's actor (no entropy) started away from its anchor moves towards it."""
+    agent, st, batch, _ = tiny
+    ft = REDQ(REDQConfig(**{**agent.cfg.__dict__, "variant": "ft", "anchor_weight": 1.0, "actor_lr": 1e-2}), OBS, ACT)
+    start = st.replace(actor=agent.init(jax.random.PRNGKey(12)).actor, actor_anchor=st.actor)
+    d0 = float(jnp.mean(jnp.sum(jnp.square(ft.act(start.actor, batch.obs) - ft.act(start.actor_anchor, batch.obs)), -1)))
+    new, _ = jax.jit(lambda s: ft.update(s, lambda k: batch, jax.random.PRNGKey(4), 20))(start)
+    d1 = float(jnp.mean(jnp.sum(jnp.square(ft.act(new.actor, batch.obs) - ft.act(new.actor_anchor, batch.obs)), -1)))
+    assert d0 > 1e-3 and d1 < 0.5 * d0
 
 
 def test_ft_variant_target_uses_target_actor_and_no_entropy(tiny):

@@ -11,6 +11,12 @@ Two actor variants (config `variant`):
           MEAN over all N critics of Q(s, a~pi) - alpha log pi.
   "ft"    FT's variant: deterministic actor tanh(mean) with a fixed exploration std, a Polyak target
           actor gives a' = mu_targ(s'), no entropy terms; the actor maximises the mean over critics.
+
+Anchor (config `anchor_weight`, both variants): the actor loss may add
+    anchor_weight * mean_B || tanh(mean_theta(s)) - tanh(mean_anchor(s)) ||^2,
+the anchor being the actor the run started from (REDQState.actor_anchor, frozen). It is for runs
+that start from a pre-trained actor with fresh critics: the gradient of a barely trained critic
+moves a walking actor anywhere, the anchor keeps it near the walk until the critics know better.
 """
 
 from __future__ import annotations
@@ -56,6 +62,10 @@ class REDQConfig:
     # which is what bounds the fused ensemble update at large batch (experiments/results/
     # bench_redq_h100_precision). Not yet used in a training run.
     critic_dtype: Literal["float32", "bfloat16"] = "float32"
+    # Weight of the squared distance (normalised action units, summed over the 12 joints, averaged
+    # over the minibatch) between the actor's deterministic action and the anchor's, in the units
+    # of Q (reward x steps). 0 = off (pre-training from scratch); the distance is logged either way.
+    anchor_weight: float = 0.0
 
     def validate(self):
         if not 1 <= self.subset_size <= self.num_critics:
@@ -66,6 +76,8 @@ class REDQConfig:
             return "redq.gamma must be in (0, 1) and redq.tau in (0, 1]"
         if self.critic_dtype not in CRITIC_DTYPES:
             return f"redq.critic_dtype must be one of {', '.join(CRITIC_DTYPES)}"
+        if not self.anchor_weight >= 0:
+            return "redq.anchor_weight must be >= 0"
         return None
 
 
@@ -79,6 +91,7 @@ class REDQState:
     critic_opt: optax.OptState
     log_alpha: jax.Array
     alpha_opt: optax.OptState
+    actor_anchor: dict  # the actor the run started from (frozen; REDQConfig.anchor_weight)
 
 
 class REDQ:
@@ -107,7 +120,7 @@ class REDQ:
         log_alpha = jnp.log(jnp.asarray(self.cfg.init_alpha, jnp.float32))
         return REDQState(actor=actor, actor_target=actor, critic=critic, critic_target=critic,
                          actor_opt=self.actor_tx.init(actor), critic_opt=self.critic_tx.init(critic),
-                         log_alpha=log_alpha, alpha_opt=self.alpha_tx.init(log_alpha))
+                         log_alpha=log_alpha, alpha_opt=self.alpha_tx.init(log_alpha), actor_anchor=actor)
 
     # ---------------------------------------------------------------------------------- acting
     def act(self, actor_params, obs_norm):
@@ -184,7 +197,8 @@ class REDQ:
         return st.replace(critic=critic, critic_target=tgt, critic_opt=opt), metrics
 
     # ----------------------------------------------------------------------------------- actor
-    def actor_loss(self, actor_params, critic_params, log_alpha, obs, key):
+    def actor_loss(self, actor_params, critic_params, log_alpha, obs, key, anchor_params=None):
+        """(loss, (log pi (B,), anchor distance (B,))); the anchor term only with anchor_params."""
         if self.cfg.variant == "ft":
             a = self.act(actor_params, obs)
             logp = jnp.zeros(obs.shape[0])
@@ -193,16 +207,20 @@ class REDQ:
             a, logp = nets.sample_action(self.actor_net, actor_params, obs, key, self._noise(key, obs.shape[0]))
             alpha = jnp.exp(log_alpha)
         q = jnp.mean(self.q_all(critic_params, obs, a), axis=0)  # mean over ALL heads (REDQ)
-        return jnp.mean(alpha * logp - q), logp
+        loss = jnp.mean(alpha * logp - q)
+        if anchor_params is None:
+            return loss, (logp, jnp.zeros(obs.shape[0]))
+        dist = jnp.sum(jnp.square(self.act(actor_params, obs) - self.act(anchor_params, obs)), -1)
+        return loss + self.cfg.anchor_weight * jnp.mean(dist), (logp, dist)
 
     def actor_step(self, st: REDQState, obs, key) -> tuple[REDQState, dict]:
-        (loss, logp), grads = jax.value_and_grad(self.actor_loss, has_aux=True)(
-            st.actor, st.critic, st.log_alpha, obs, key)
+        (loss, (logp, dist)), grads = jax.value_and_grad(self.actor_loss, has_aux=True)(
+            st.actor, st.critic, st.log_alpha, obs, key, st.actor_anchor)
         grads = self._mean(grads)
         upd, opt = self.actor_tx.update(grads, st.actor_opt, st.actor)
         actor = optax.apply_updates(st.actor, upd)
         st = st.replace(actor=actor, actor_opt=opt)
-        metrics = self._mean({"actor_loss": loss, "entropy": -jnp.mean(logp)})
+        metrics = self._mean({"actor_loss": loss, "entropy": -jnp.mean(logp), "anchor_dist": jnp.mean(dist)})
         if self.cfg.variant == "ft":
             st = st.replace(actor_target=optax.incremental_update(actor, st.actor_target, self.cfg.tau))
         else:

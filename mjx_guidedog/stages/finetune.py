@@ -4,7 +4,8 @@
 
 Starts from the pre-trained actor, critics and normaliser (`--init`: a pretrain run directory;
 a bare policy bundle gives fresh critics, which train.actor_warmup_env_steps can train alone first:
-experiments/results/finetune_warmup/) and keeps training them with REDQ on
+experiments/results/finetune_warmup/; redq.anchor_weight keeps the actor near the pre-trained one
+while they are still poor: experiments/results/finetune_anchor/) and keeps training them with REDQ on
     r_fine = 0.45 r_pose + 0.04 r_vel + 0.2 r_ee + 0.15 r_root_pose + 0.1 r_root_vel
              + 0.05 r_f + 0.01 r_h
 (r_f: joint torques vs those just before a feedback force began, r_h: torso height vs before;

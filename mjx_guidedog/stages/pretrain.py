@@ -19,7 +19,9 @@ normaliser (agent.msgpack); a bare policy bundle gives the actor and normaliser,
 The normaliser keeps its statistics (it stays frozen if it was). With a walking actor you will
 usually also want --set train.initial_random_steps=0 (no uniform-random warm-up transitions) and
 --set env.episode.curriculum=false (full-length episodes from the start), and with fresh critics
---set train.actor_warmup_env_steps=N (the critics learn alone first).
+--set train.actor_warmup_env_steps=N (the critics learn alone first) and perhaps
+--set redq.anchor_weight=W (the actor pulled towards the one it started from; 0.1 kept the walking
+actor walking in a CPU reward fine-tune where 0.01 and 0 collapsed: experiments/results/finetune_anchor/).
 """
 
 from __future__ import annotations

@@ -48,8 +48,17 @@ def load(path: str | Path) -> Pretrained:
 
         pre = config_lib.from_dict(PretrainConfig, json.loads((path / "config.json").read_text()), str(path / "config.json"))
         agent = REDQ(pre.redq, pol.obs_dim, pol.action_dim)
-        template = {"agent": agent.init(jax.random.PRNGKey(0)), "norm": nz.init(pol.obs_dim)}
-        tree, _ = ckpt.load_tree(agent_file, template)
+        fresh = agent.init(jax.random.PRNGKey(0))
+        try:
+            tree, _ = ckpt.load_tree(agent_file, {"agent": fresh, "norm": nz.init(pol.obs_dim)})
+        except GuidedogInputError as e:
+            # an agent.msgpack saved before REDQState had its actor_anchor (the last field, so
+            # the other arrays keep their positions): load without it, anchor to the saved actor
+            try:
+                tree, _ = ckpt.load_tree(agent_file, {"agent": fresh.replace(actor_anchor=None), "norm": nz.init(pol.obs_dim)})
+            except GuidedogInputError:
+                raise e from None
+            tree["agent"] = tree["agent"].replace(actor_anchor=tree["agent"].actor)
         return Pretrained(tree["agent"].actor, tree["norm"], tree["agent"], pre.redq, pol.env_config, pol.obs_dim, str(path))
     return Pretrained(pol.params, norm, None, None, pol.env_config, pol.obs_dim, str(path))
 
@@ -105,7 +114,7 @@ def widen(pre: Pretrained, new_obs_dim: int, agent: REDQ, key) -> tuple[REDQStat
         critic, critic_t, log_alpha = fresh.critic, fresh.critic_target, fresh.log_alpha
     st = REDQState(actor=actor, actor_target=actor, critic=critic, critic_target=critic_t,
                    actor_opt=agent.actor_tx.init(actor), critic_opt=agent.critic_tx.init(critic),
-                   log_alpha=log_alpha, alpha_opt=agent.alpha_tx.init(log_alpha))
+                   log_alpha=log_alpha, alpha_opt=agent.alpha_tx.init(log_alpha), actor_anchor=actor)
     norm = nz.NormState(mean=jnp.concatenate([pre.norm.mean, jnp.zeros(extra)]),
                         var=jnp.concatenate([pre.norm.var, jnp.ones(extra)]), count=pre.norm.count)
     return st, norm
