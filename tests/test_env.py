@@ -541,6 +541,35 @@ def test_the_arm_filter_goes_along_with_the_handle_sway():
     assert PerturbConfig(feedback_arm_tau_s=-0.1).validate() is not None
 
 
+def test_reference_range_curriculum_grows_from_the_clip_to_the_ranges():
+    """episode.reference_range_env_steps: at the start every episode plays the clip at rate 1,
+    straight; halfway the deviations of the same draws are halved; at the end they are the full
+    draws (the same as with the curriculum off)."""
+    from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
+
+    rng = dict(reference_rate=(0.6, 1.2), reference_yaw_rate=(-0.4, 0.4))
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    full = GuideDogEnv(EnvConfig(episode=EpisodeConfig(**rng)), num_envs=10)
+    cur = GuideDogEnv(EnvConfig(episode=EpisodeConfig(**rng, reference_range_env_steps=1000)), num_envs=10)
+
+    def draws(env, n):
+        ex = jax.vmap(lambda k: env.reset(k, jnp.asarray(n, jnp.int32)))(keys).info["env"]
+        return np.asarray(ex.ref_rate), np.asarray(ex.ref_yaw_rate)
+
+    r_full, y_full = draws(full, 0)
+    assert np.ptp(r_full) > 0.2 and np.ptp(y_full) > 0.3  # the draws do vary
+    r0, y0 = draws(cur, 0)
+    np.testing.assert_allclose(r0, 1.0)
+    np.testing.assert_allclose(y0, 0.0)
+    r_half, y_half = draws(cur, 50)  # 50 steps x 10 envs = half of 1000 env steps
+    np.testing.assert_allclose(r_half, 1.0 + 0.5 * (r_full - 1.0), rtol=1e-6)
+    np.testing.assert_allclose(y_half, 0.5 * y_full, rtol=1e-6, atol=1e-7)
+    r_end, y_end = draws(cur, 10**6)
+    np.testing.assert_allclose(r_end, r_full, rtol=1e-6)
+    np.testing.assert_allclose(y_end, y_full, rtol=1e-6)
+    assert EpisodeConfig(reference_range_env_steps=-1).validate() is not None
+
+
 def test_feedback_cap_curriculum_schedule():
     import dataclasses
 

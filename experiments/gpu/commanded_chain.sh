@@ -4,8 +4,9 @@
 #   1. pretrain FROM the walking random-push policy (INIT) under reactive feedback forces + random
 #      pushes, the force cap growing from 5 N to 20 N over CAP_STEPS env steps, the reference clip
 #      played at 0.6-1.2x with a -0.4..0.4 rad/s yaw rate (so the base learns the speeds and turns
-#      the residual will command); critics learn alone for the first 3 M env steps (fresh critics,
-#      walking actor: an actor update from untrained critics undoes the walk);
+#      the residual will command), those ranges too growing from (1x, 0 rad/s) over CAP_STEPS (the
+#      walking policy falls at once at most of them); critics learn alone for the first 3 M env
+#      steps (fresh critics, walking actor: an actor update from untrained critics undoes the walk);
 #   2. then STAGES on that base: the residual commanding the reference (obs window 16) and / or the
 #      reward fine-tune with the pre-training run's own critics.
 #   MODE=start WAIT=545 WALL=360 RES_WALL=160 FT_WALL=130 bash experiments/gpu/commanded_chain.sh
@@ -26,7 +27,8 @@ FORCE='--set env.perturb.feedback_force_n=[5,20]'  # every stage: the person pul
 export PRE_SET="--init $INIT --set train.initial_random_steps=0 --set env.episode.curriculum=false \
 --set train.actor_warmup_env_steps=3000000 --set env.perturb.mode=feedback+random \
 --set env.perturb.feedback_model=reactive --set env.perturb.feedback_arm_tau_s=0.5 \
-$FORCE --set env.perturb.feedback_cap_env_steps=$CAP_STEPS $RANGES ${EXTRA:-}"
+$FORCE --set env.perturb.feedback_cap_env_steps=$CAP_STEPS $RANGES \
+--set env.episode.reference_range_env_steps=$CAP_STEPS ${EXTRA:-}"
 export RES_SET="--set env.episode.reference_command=true $RANGES $FORCE --set obs_window=16 \
 --set follow_episodes=0"
 export FT_SET="$FORCE --set follow_episodes=0 ${EXTRA:-}"

@@ -109,6 +109,14 @@ class EpisodeConfig:
     # heading. A base that can turn and change speed on command (with reference_rate) is what a
     # residual that follows the person's twist and pull can steer. Evaluation uses 0.
     reference_yaw_rate: tuple[float, float] = (0.0, 0.0)
+    # Range curriculum for a walking policy taken on to the ranges above (0 = off): over this many
+    # env steps in all, each episode's drawn rate and yaw rate move from the clip's own (1, 0 rad/s)
+    # to the full draw, linearly: rate = 1 + (u - 1) x progress, yaw = u x progress. Why: the
+    # walking random-push H100 policy, trained at rate 1 on a straight clip, falls in most episodes
+    # drawn over [0.6, 1.2] x [-0.4, 0.4] rad/s (CPU: training episodes of 15-20 steps, against
+    # 51-81 at rate 1 under the same forces), so a curriculum that starts at the full ranges
+    # starts from falls. Per-episode draws only (reference_command's range is the full one).
+    reference_range_env_steps: int = 0
     # Commanded reference: env.step also takes an action of 12 + 2 entries, the last two a command
     # u in [-1, 1]^2 that sets the clip's rate and yaw rate from this step on (u = 0: rate 1, not
     # turning; u = +-1: the ends of reference_rate / reference_yaw_rate), the reference continuing
@@ -135,6 +143,8 @@ class EpisodeConfig:
             return "episode.reference_rate must be [low, high] with 0 < low <= high"
         if not self.reference_yaw_rate[0] <= self.reference_yaw_rate[1]:
             return "episode.reference_yaw_rate must be [low, high] (rad/s) with low <= high"
+        if self.reference_range_env_steps < 0:
+            return "episode.reference_range_env_steps must be >= 0"
         if self.reference_command and not (self.reference_rate[0] <= 1.0 <= self.reference_rate[1]
                                            and self.reference_yaw_rate[0] <= 0.0 <= self.reference_yaw_rate[1]):
             return "episode.reference_command needs reference_rate around 1 and reference_yaw_rate around 0"

@@ -333,6 +333,9 @@ class GuideDogEnv(Env):
         ep = self.cfg.episode  # commanded, episodes start at rate 1, straight
         rate = draw(2, (1.0, 1.0) if ep.reference_command else ep.reference_rate)
         yaw_rate = draw(3, (0.0, 0.0) if ep.reference_command else ep.reference_yaw_rate)
+        if ep.reference_range_env_steps > 0:  # static: the range curriculum from (1, 0) outwards
+            frac = self._curriculum_progress(jnp.asarray(step_count, jnp.int32), ep.reference_range_env_steps)
+            rate, yaw_rate = 1.0 + (rate - 1.0) * frac, yaw_rate * frac
         p_ref = self.cfg.episode.reference_init_prob
         if p_ref > 0:  # static: no cost when off
             f = motion.frame_at(self.clip, t0)
