@@ -6,7 +6,9 @@
 #      played at 0.6-1.2x with a -0.4..0.4 rad/s yaw rate (so the base learns the speeds and turns
 #      the residual will command), those ranges too growing from (1x, 0 rad/s) over CAP_STEPS (the
 #      walking policy falls at once at most of them); critics learn alone for the first 3 M env
-#      steps (fresh critics, walking actor: an actor update from untrained critics undoes the walk);
+#      steps (fresh critics, walking actor: an actor update from untrained critics undoes the walk),
+#      then the actor is anchored to the walk with weight ANCHOR (0.1; CPU evidence for both in
+#      experiments/results/pretrain_cpu_curriculum/);
 #   2. then STAGES on that base: the residual commanding the reference (obs window 16) and / or the
 #      reward fine-tune with the pre-training run's own critics.
 #   MODE=start WAIT=545 WALL=360 RES_WALL=160 FT_WALL=130 bash experiments/gpu/commanded_chain.sh
@@ -28,7 +30,7 @@ export PRE_SET="--init $INIT --set train.initial_random_steps=0 --set env.episod
 --set train.actor_warmup_env_steps=3000000 --set env.perturb.mode=feedback+random \
 --set env.perturb.feedback_model=reactive --set env.perturb.feedback_arm_tau_s=0.5 \
 $FORCE --set env.perturb.feedback_cap_env_steps=$CAP_STEPS $RANGES \
---set env.episode.reference_range_env_steps=$CAP_STEPS ${EXTRA:-}"
+--set env.episode.reference_range_env_steps=$CAP_STEPS --set redq.anchor_weight=${ANCHOR:-0.1} ${EXTRA:-}"
 export RES_SET="--set env.episode.reference_command=true $RANGES $FORCE --set obs_window=16 \
 --set follow_episodes=0"
 export FT_SET="$FORCE --set follow_episodes=0 ${EXTRA:-}"
