@@ -113,9 +113,10 @@ class EpisodeConfig:
     # env steps in all, each episode's drawn rate and yaw rate move from the clip's own (1, 0 rad/s)
     # to the full draw, linearly: rate = 1 + (u - 1) x progress, yaw = u x progress. Why: the
     # walking random-push H100 policy, trained at rate 1 on a straight clip, falls in most episodes
-    # drawn over [0.6, 1.2] x [-0.4, 0.4] rad/s (CPU: training episodes of 15-20 steps, against
-    # 51-81 at rate 1 under the same forces), so a curriculum that starts at the full ranges
-    # starts from falls. Per-episode draws only (reference_command's range is the full one).
+    # drawn over [0.6, 1.2] x [-0.4, 0.4] rad/s (CPU: training episodes of 15-22 steps, against
+    # 51-84 at the start of this ramp, experiments/results/pretrain_cpu_curriculum/), so a
+    # curriculum that starts at the full ranges starts from falls. Per-episode draws only
+    # (reference_command's range is the full one).
     reference_range_env_steps: int = 0
     # Commanded reference: env.step also takes an action of 12 + 2 entries, the last two a command
     # u in [-1, 1]^2 that sets the clip's rate and yaw rate from this step on (u = 0: rate 1, not

@@ -20,8 +20,11 @@ The normaliser keeps its statistics (it stays frozen if it was). With a walking 
 usually also want --set train.initial_random_steps=0 (no uniform-random warm-up transitions) and
 --set env.episode.curriculum=false (full-length episodes from the start), and with fresh critics
 --set train.actor_warmup_env_steps=N (the critics learn alone first) and perhaps
---set redq.anchor_weight=W (the actor pulled towards the one it started from; 0.1 kept the walking
-actor walking in a CPU reward fine-tune where 0.01 and 0 collapsed: experiments/results/finetune_anchor/).
+--set redq.anchor_weight=W (the actor pulled towards the one it started from). At CPU size 0.1
+kept the walking actor walking in a reward fine-tune where 0.01 and 0 collapsed
+(experiments/results/finetune_anchor/); in this stage, under feedback forces and widening
+reference ranges, 0.1 only slowed the loss of the walk and 1 kept it but hardly let the actor move
+(experiments/results/pretrain_cpu_curriculum/).
 """
 
 from __future__ import annotations
