@@ -23,7 +23,8 @@ own motion, not from the feedback. A follower can only remove the difference.
 The cap is a traced argument (a shallow copy of the env whose perturber's config holds it), so each
 policy architecture compiles once for all caps; every cap sees the same episodes (same key).
 
-Outputs in OUT_DIR: feedback_tolerance.md (command, machine, device, wall time, table),
+Outputs in OUT_DIR: feedback_tolerance.md (command, machine, device, wall time, table; a second
+table per intent: falls and the motion along it, where the policy's own heading drift shows),
 feedback_tolerance.png (falls and force vs cap), feedback_tolerance.json (every point's summary).
 --tiny (CI, CPU): the committed walking H100 policy (unless --policy is given), caps 5 30, 4 episodes
 x 60 steps.
@@ -46,6 +47,7 @@ FULL = {"caps": [5.0, 10.0, 15.0, 20.0, 30.0], "episodes": 100, "steps": 165,
         "out_dir": pt.HERE / "results" / "feedback_tolerance"}
 # the committed walking H100 policy: it reaches the feedback, so the tiny numbers mean something
 WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
+INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")  # follow_eval.follow_summary's names
 TINY = {"caps": [5.0, 30.0], "episodes": 4, "steps": 60, "out_dir": pt.HERE / "results" / "feedback_tolerance_tiny"}
 
 
@@ -199,6 +201,21 @@ def main(argv=None) -> int:
             early = sum(s["fall_causes"].values())
             lines.append(f"| {label} | {cap:g} | {_num(s['fell_rate'], '.2f')} | {s['fall_causes']['contact']}/{early} | "
                          f"{_num(s['force']['mean'], '.1f')} | {_num(s['followed_rate'], '.2f')} |")
+    # The aggregate hides which intents end the walk and which way the robot turns by itself: per
+    # intent, the episodes that ended early of those that got it, and the mean motion along it.
+    lines += ["", "Per intent: episodes that ended early / episodes with that intent, and the mean motion along "
+              "the command during the feedback (pull back, push forward: m/s of velocity change along it; "
+              "twist left, right: rad of heading change towards it since the onset; > 0 = the commanded way). "
+              "The twist rows with no intent show the policy's own heading drift, with the sign flipped "
+              "between left and right.", "",
+              "| policy | cap (N) | " + " | ".join(n.replace("_", " ") for n in INTENTS) + " |",
+              "|---|---|" + "---|" * len(INTENTS)]
+    for label, by_cap in results.items():
+        for cap in a.caps:
+            s = by_cap[str(cap)]
+            cells = [f"{sum(s[f'{n}_falls'].values())}/{s[f'{n}_episodes']}, {_num(s[f'{n}_along'], '+.2f')}"
+                     for n in INTENTS]
+            lines.append(f"| {label} | {cap:g} | " + " | ".join(cells) + " |")
     lines += ["", "![feedback tolerance](feedback_tolerance.png)", ""]
     (a.out_dir / "feedback_tolerance.md").write_text("\n".join(lines))
     (a.out_dir / "feedback_tolerance.json").write_text(json.dumps(

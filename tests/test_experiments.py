@@ -219,7 +219,14 @@ def test_feedback_tolerance_tiny(tmp_path):
     assert sum(lo["fall_causes"].values()) == round(lo["fell_rate"] * lo["episodes"])
     assert blob["arm_tau_s"] == 0.5 and blob["results"]["walking_h100 (no intent)"]["30.0"]["force"]["mean"] < hi["force"]["mean"]
     md = (out / "feedback_tolerance.md").read_text()
-    assert "Command: `python experiments/feedback_tolerance.py --tiny" in md and len(_rows(md)) == 5
+    # two tables, each a header and 2 policy rows x 2 caps; the per-intent cells render the JSON's
+    # counts, and the early endings they count (of episodes that got feedback) are within the total
+    rows = _rows(md)
+    assert "Command: `python experiments/feedback_tolerance.py --tiny" in md and len(rows) == 10
+    intents = ("pull_back", "push_forward", "twist_left", "twist_right")
+    cells = next(r for r in rows[5:] if r[:2] == ["walking_h100", "5"])[2:]
+    assert [c.split(",")[0] for c in cells] == [f"{sum(lo[f'{n}_falls'].values())}/{lo[f'{n}_episodes']}" for n in intents]
+    assert sum(int(c.split("/")[0]) for c in cells) <= sum(lo["fall_causes"].values())
     assert _png_ok(out / "feedback_tolerance.png")
     r = _script("feedback_tolerance.py", "--caps", "0", "--policy", "x=nope.msgpack")
     assert r.returncode != 0 and "--caps" in r.stderr
