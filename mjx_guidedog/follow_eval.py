@@ -8,7 +8,8 @@ for 4 s through the handle spring-damper. Per episode:
   along_command    pull/push: mean over the feedback of (v - v_onset) . u, u the unit intended
                    velocity change (m/s; > 0 = it slowed down / sped up as asked)
                    twist: mean over the feedback of the heading change since the onset, signed so
-                   that > 0 = it turned the way it was pulled (rad)
+                   that > 0 = it turned the way it was pulled (rad); the onset values are the
+                   person's arm-filtered ones (FeedbackState.ref_velocity / ref_yaw)
   followed         along_command > 0 (moved in the commanded direction)
   fall_cause       index into FALL_CAUSES of what ended the episode before its time limit (the
                    env's fail/* flags, first set one), -1 if it did not end early

@@ -67,8 +67,12 @@ class FeedbackState:
     ref_height: jax.Array  # () trunk height just before the force began (m), for r_h
     hand_pos: jax.Array  # (2,) reactive model: the person's hand, world x, y (m)
     hand_vel: jax.Array  # (2,) its velocity (m/s), fixed from the onset
-    ref_velocity: jax.Array  # (2,) robot velocity just before the onset (m/s): "follows" is measured against it
-    ref_yaw: jax.Array  # () robot heading just before the onset (rad)
+    # robot velocity (m/s) and heading (rad) just before the onset: "follows" is measured against
+    # them. With the arm (feedback_arm_tau_s > 0) they are the arm's filtered values, the pace the
+    # person keeps; the filter lags a robot that turns by itself (see experiments/results/
+    # pretrain_cpu_feedback_5_10/), which shifts the twist rows of follow_eval
+    ref_velocity: jax.Array  # (2,)
+    ref_yaw: jax.Array  # ()
     # the person's arm (feedback_arm_tau_s > 0): the handle's motion low-passed (first order, time
     # constant feedback_arm_tau_s) and the robot's walking velocity and heading (two such stages in
     # a row: the pace the person keeps beside the robot); unused when it is 0
