@@ -47,7 +47,6 @@ FULL = {"caps": [5.0, 10.0, 15.0, 20.0, 30.0], "episodes": 100, "steps": 165,
         "out_dir": pt.HERE / "results" / "feedback_tolerance"}
 # the committed walking H100 policy: it reaches the feedback, so the tiny numbers mean something
 WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
-INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")  # follow_eval.follow_summary's names
 TINY = {"caps": [5.0, 30.0], "episodes": 4, "steps": 60, "out_dir": pt.HERE / "results" / "feedback_tolerance_tiny"}
 
 
@@ -208,13 +207,13 @@ def main(argv=None) -> int:
               "twist left, right: rad of heading change towards it since the onset; > 0 = the commanded way). "
               "The twist rows with no intent show the policy's own heading drift, with the sign flipped "
               "between left and right.", "",
-              "| policy | cap (N) | " + " | ".join(n.replace("_", " ") for n in INTENTS) + " |",
-              "|---|---|" + "---|" * len(INTENTS)]
+              "| policy | cap (N) | " + " | ".join(n.replace("_", " ") for n in follow_eval.INTENT_NAMES) + " |",
+              "|---|---|" + "---|" * len(follow_eval.INTENT_NAMES)]
     for label, by_cap in results.items():
         for cap in a.caps:
             s = by_cap[str(cap)]
             cells = [f"{sum(s[f'{n}_falls'].values())}/{s[f'{n}_episodes']}, {_num(s[f'{n}_along'], '+.2f')}"
-                     for n in INTENTS]
+                     for n in follow_eval.INTENT_NAMES]
             lines.append(f"| {label} | {cap:g} | " + " | ".join(cells) + " |")
     lines += ["", "![feedback tolerance](feedback_tolerance.png)", ""]
     (a.out_dir / "feedback_tolerance.md").write_text("\n".join(lines))

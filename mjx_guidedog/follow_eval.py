@@ -32,6 +32,8 @@ from .evaluation import eval_env_config, summarize
 
 
 FALL_CAUSES = ("contact", "root_pos", "root_rot", "joint_limit", "unstable")  # GuideDogEnv's fail/* metrics
+# follow_summary's per-intent key prefixes, in the order of env.perturbations' intent ids
+INTENT_NAMES = ("pull_back", "push_forward", "twist_left", "twist_right")
 
 
 def follow_env_config(cfg: EnvConfig, steps: int = 165) -> EnvConfig:
@@ -106,8 +108,7 @@ def follow_summary(per: dict, steps: int) -> dict:
         v = per[k][has]
         out[k] = {"mean": float(v.mean()) if len(v) else float("nan"), "std": float(v.std()) if len(v) else float("nan")}
     out["followed_rate"] = float(per["followed"][has].mean()) if has.any() else float("nan")
-    names = ("pull_back", "push_forward", "twist_left", "twist_right")
-    for i, name in enumerate(names):
+    for i, name in enumerate(INTENT_NAMES):
         m = has & (per["intent"] == i)
         out[f"{name}_along"] = float(per["along_command"][m].mean()) if m.any() else float("nan")
         out[f"{name}_force"] = float(per["force"][m].mean()) if m.any() else float("nan")

@@ -223,7 +223,7 @@ def test_feedback_tolerance_tiny(tmp_path):
     # counts, and the early endings they count (of episodes that got feedback) are within the total
     rows = _rows(md)
     assert "Command: `python experiments/feedback_tolerance.py --tiny" in md and len(rows) == 10
-    intents = ("pull_back", "push_forward", "twist_left", "twist_right")
+    from mjx_guidedog.follow_eval import INTENT_NAMES as intents
     cells = next(r for r in rows[5:] if r[:2] == ["walking_h100", "5"])[2:]
     assert [c.split(",")[0] for c in cells] == [f"{sum(lo[f'{n}_falls'].values())}/{lo[f'{n}_episodes']}" for n in intents]
     assert sum(int(c.split("/")[0]) for c in cells) <= sum(lo["fall_causes"].values())
