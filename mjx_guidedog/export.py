@@ -194,7 +194,7 @@ def build_export(bundle: dict, source: str) -> tuple[dict, bytes, Path]:
                                                 "height_lambda")},
         "episode": {k: getattr(ec, k) for k in ("max_steps", "max_root_pos_error", "max_root_rot_error",
                                                  "joint_limit_margin", "trunk_clearance", "link_clearance",
-                                                 "max_joint_vel")},
+                                                 "max_joint_vel", "hold_heading_max_rad")},
         "gait": {"gain": float(DEFAULT_GAIN * pc.gait_gain_scale), "mask": _floats(DEFAULT_MASK),
                  "mass_kg": DEFAULT_HUMAN_MASS_KG},
         "model": {"scene": str(files[0]), "dir": str(scene_dir),

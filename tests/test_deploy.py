@@ -239,6 +239,48 @@ def test_closed_loop_matches_mjx_for_a_few_steps(c_rollouts, mjx_rollouts):
     assert fell_somewhere and not c_rollouts[0]["summary"]["fell"]
 
 
+def test_hold_heading_export_matches_mjx_across_the_wrap(binary, tmp_path):
+    """episode.hold_heading_max_rad reaches the C loop through the export: 24 steps from phase 0 (a
+    wrap at step 20) agree with the MJX env run with it (pi: the whole heading error kept), and
+    differ after the wrap from the same policy exported with 0 (its heading snaps to the robot's).
+    An export from before the field runs as 0."""
+    import dataclasses
+
+    from mjx_guidedog.env import GuideDogEnv
+
+    cfg = EnvConfig()
+    cfg = dataclasses.replace(cfg, episode=dataclasses.replace(cfg.episode, hold_heading_max_rad=float(np.pi)))
+    runs = {}
+    for hold, c in ((True, cfg), (False, EnvConfig())):
+        ckpt = tmp_path / f"hold_{hold}.msgpack"
+        checkpoint.save_policy(ckpt, _actor(0, 0.1), _normalizer(0), _meta(c))  # the quiet actor
+        exp = tmp_path / f"hold_{hold}"
+        assert export.main(["--checkpoint", str(ckpt), "--out", str(exp)]) == 0
+        assert json.loads((exp / "export.json").read_text())["episode"]["hold_heading_max_rad"] == (np.pi if hold else 0)
+        r = _run(binary, "--export", exp, "--steps", 24, "--start-phase", "0", "--obs-out", tmp_path / f"o{hold}.csv")
+        assert r.returncode == 0, r.stderr
+        runs[hold] = np.loadtxt(tmp_path / f"o{hold}.csv", delimiter=",", ndmin=2)
+    pol = policy.load(tmp_path / "hold_True.msgpack")
+    env = GuideDogEnv(cfg)
+    assert pol.env_config == cfg
+    s = jax.jit(lambda k: env.reset(k, start_phase=0.0))(jax.random.PRNGKey(0))
+    step, act = jax.jit(env.step), jax.jit(pol.act)
+    c_hold, c_snap = runs[True], runs[False]
+    n = len(c_hold) - 1
+    assert n == 24, "the policy fell: pick a quieter one"
+    for k in range(n):
+        s = step(s, act(s.obs))
+        np.testing.assert_allclose(c_hold[k + 1], np.asarray(s.obs), atol=3e-4, rtol=0, err_msg=str(k))
+    wrap = 20  # the first observation after the wrap (clip time 20 x 0.033 s > 0.633 s)
+    np.testing.assert_allclose(c_hold[:wrap], c_snap[:wrap], atol=1e-9)
+    assert np.abs(c_hold[wrap:] - c_snap[wrap:]).max() > 0.03  # measured 0.125
+    _edit_json(tmp_path / "hold_False", lambda d: d["episode"].pop("hold_heading_max_rad"))
+    r = _run(binary, "--export", tmp_path / "hold_False", "--steps", 24, "--start-phase", "0",
+             "--obs-out", tmp_path / "old.csv")
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(np.loadtxt(tmp_path / "old.csv", delimiter=",", ndmin=2), c_snap)
+
+
 # --------------------------------------------------------------------------- run, CSV, gait
 def test_run_cli_writes_csv_and_summary(bundles, tmp_path):
     exp = bundles["quiet"][1]
@@ -319,10 +361,12 @@ def _bad_cases(exp: Path):
         ("missing motion", lambda: (exp / "motion.txt").unlink(), "motion file of the export not found"),
         ("changed scene", lambda: _edit_json(exp, lambda d: d["model"]["files"][1].__setitem__("sha256", "0" * 64)),
          "model file changed since the export"),
+        ("negative heading hold", lambda: _edit_json(exp, lambda d: d["episode"].__setitem__("hold_heading_max_rad", -0.1)),
+         "'episode.hold_heading_max_rad' must be >= 0"),
     ]
 
 
-@pytest.mark.parametrize("case", range(11))
+@pytest.mark.parametrize("case", range(12))
 def test_bad_export_gives_one_clear_error(binary, broken, case):
     name, damage, message = _bad_cases(broken)[case]
     damage()

@@ -476,6 +476,48 @@ def test_reference_command_equals_the_fixed_rate_reference():
     assert EpisodeConfig(reference_command=True, reference_rate=(1.1, 1.2)).validate() is not None
 
 
+@pytest.mark.parametrize("yaw_rate", [0.0, 0.3])
+def test_hold_heading_keeps_the_reference_heading_error_up_to_its_bound(yaw_rate):
+    """episode.hold_heading_max_rad: at the cycle wrap x, y re-anchor to the robot and the heading
+    keeps up to the bound of its reference-minus-robot error (also while the reference turns); 0
+    snaps it onto the robot's. The robot is turned 0.2 rad off the reference before the wrap."""
+    import dataclasses
+
+    from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
+
+    ep = dataclasses.replace(EpisodeConfig(), reference_yaw_rate=(yaw_rate, yaw_rate))
+    for hold in (0.0, 0.05, np.pi):
+        env = GuideDogEnv(EnvConfig(episode=dataclasses.replace(ep, hold_heading_max_rad=hold)))
+        step = jax.jit(env.step)
+        s = jax.jit(lambda k: env.reset(k, start_phase=0.0))(jax.random.PRNGKey(0))
+        q = s.pipeline_state.qpos
+        s = s.replace(pipeline_state=s.pipeline_state.replace(
+            qpos=q.at[3:7].set(Q.mul(Q.from_yaw(jnp.float32(0.2)), q[3:7]))))
+        for _ in range(40):
+            ex = s.info["env"]
+            s = step(s, _replay_action(env, s))
+            assert not float(s.done)
+            if int(s.info["env"].anchor.cycle) > int(ex.anchor.cycle):
+                break
+        else:
+            pytest.fail("no cycle wrap in 40 steps")
+        new = s.info["env"]
+        t = env.clip_time(new, s.info["steps"])
+        before, after = env.reference(ex, t), env.reference(new, t)
+        np.testing.assert_allclose(new.anchor.robot_xy, s.pipeline_state.qpos[:2], atol=1e-6)
+        # heading error (reference minus robot) before the wrap, and what the wrap kept of it
+        err = float(Q.yaw(before.root_quat) - Q.yaw(s.pipeline_state.qpos[3:7]))
+        kept = float(Q.yaw(after.root_quat) - Q.yaw(s.pipeline_state.qpos[3:7]))
+        assert abs(err) > 0.1  # the 0.2 rad turn is still mostly there
+        assert kept == pytest.approx(np.clip(err, -hold, hold), abs=1e-4), hold
+    from mjx_guidedog import config as config_lib
+    from mjx_guidedog.errors import GuidedogInputError
+
+    for bad in ("-0.1", "4"):
+        with pytest.raises(GuidedogInputError, match="hold_heading_max_rad must be in"):
+            config_lib.override(EnvConfig(), [f"episode.hold_heading_max_rad={bad}"])
+
+
 def test_reactive_feedback_force_vanishes_when_the_robot_follows():
     from mjx_guidedog.env.config import PerturbConfig
 

@@ -573,6 +573,7 @@ typedef struct {
   double k_pose, k_joint_vel, k_ee, k_root_pose, k_root_vel, force_lambda, height_lambda;
   int max_steps;
   double max_root_pos_error, max_root_rot_error, joint_limit_margin, trunk_clearance, link_clearance, max_joint_vel;
+  double hold_heading_max_rad; /* episode.hold_heading_max_rad: heading error kept at the wrap */
   /* gait */
   double gait_gain, gait_mask[3], gait_mass;
   /* files */
@@ -767,6 +768,9 @@ static void load_export(const char *dir, Export *e, int need_model) {
   e->trunk_clearance = num_field(r, "episode.trunk_clearance");
   e->link_clearance = num_field(r, "episode.link_clearance");
   e->max_joint_vel = pos_field(r, "episode.max_joint_vel");
+  /* optional (exports before it re-anchor the heading too, as their policies were trained) */
+  const gj_value *epi = field(r, "episode", GJ_OBJECT);
+  e->hold_heading_max_rad = gj_get(epi, "hold_heading_max_rad") ? nonneg_field(r, "episode.hold_heading_max_rad") : 0.0;
   e->gait_gain = nonneg_field(r, "gait.gain");
   nums_field(r, "gait.mask", e->gait_mask, 3);
   e->gait_mass = pos_field(r, "gait.mass_kg");
@@ -1326,7 +1330,15 @@ static void episode_step(Episode *ep, const double action[NJ], const Gait *gait,
   /* 4. reference, re-anchored at each cycle wrap */
   ep->steps++;
   double t = ep->t0 + ep->steps * e->ctrl_dt;
-  if (floor(t / ep->c->duration) > ep->anchor.cycle) set_anchor(ep, qpos, t);
+  if (floor(t / ep->c->duration) > ep->anchor.cycle) {
+    double held = ep->anchor.dyaw; /* not turning here: the reference heading offset goes on */
+    set_anchor(ep, qpos, t);
+    if (e->hold_heading_max_rad > 0) { /* GuideDogEnv.step: keep up to the bound of the error */
+      double err = held - ep->anchor.dyaw, h = e->hold_heading_max_rad;
+      err = atan2(sin(err), cos(err));
+      ep->anchor.dyaw += err > h ? h : (err < -h ? -h : err);
+    }
+  }
   RefFrame ref;
   reference(ep, t, &ref);
   /* 5. reward */

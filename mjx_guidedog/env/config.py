@@ -8,6 +8,7 @@ or `dataclasses.replace` to change them, never mutate.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 PerturbMode = Literal["none", "gait", "random", "both", "feedback", "feedback+random"]
@@ -124,6 +125,17 @@ class EpisodeConfig:
     # from where it is. Episodes start at rate 1, not turning. For a controller on top of a base
     # pre-trained over those ranges (the residual stage then gives its policy the 2 extra entries).
     reference_command: bool = False
+    # Heading carried across the cycle wrap (rad): at each wrap x, y re-anchor to the robot, and so
+    # does the heading, except for up to this much of the reference-minus-robot heading error.
+    # 0 re-anchors the heading fully, so a policy that turns a little each cycle is never told: the
+    # walking random-push H100 policy drifts right at -0.105 rad/s with no force
+    # (feedback_tolerance/by_intent/eval_none/). > 0 keeps up to that error across the wrap, so a
+    # steady drift shows in the observation's future frames and costs root-pose reward. The bound
+    # keeps the error near what a policy trained with 0 sees within a cycle: with the full error
+    # kept (pi) that policy falls within 1 s once it reaches ~0.13 rad
+    # (experiments/results/hold_heading/). Position always re-anchors (an along-track error would
+    # end the episode at max_root_pos_error within seconds).
+    hold_heading_max_rad: float = 0.0
     max_root_pos_error: float = 1.0  # m
     max_root_rot_error: float = 1.5707963  # rad (pi/2)
     joint_limit_margin: float = 0.02  # rad beyond the limit ends the episode
@@ -146,6 +158,8 @@ class EpisodeConfig:
             return "episode.reference_yaw_rate must be [low, high] (rad/s) with low <= high"
         if self.reference_range_env_steps < 0:
             return "episode.reference_range_env_steps must be >= 0"
+        if not 0.0 <= self.hold_heading_max_rad <= math.pi:
+            return "episode.hold_heading_max_rad must be in [0, pi] rad (pi keeps the whole heading error)"
         if self.reference_command and not (self.reference_rate[0] <= 1.0 <= self.reference_rate[1]
                                            and self.reference_yaw_rate[0] <= 0.0 <= self.reference_yaw_rate[1]):
             return "episode.reference_command needs reference_rate around 1 and reference_yaw_rate around 0"

@@ -19,7 +19,8 @@ finished episode ended in: time-limit endings (truncation = 1) bootstrap from it
 Design choices (see README "Environment"):
 - The 0.3 s warm-up on the default pose (FT) is simulated once, in C MuJoCo at construction, on the
   nominal model; every episode starts from that settled state, so a reset costs no physics.
-- The reference is re-anchored (x, y and heading) to the robot at reset and at each cycle wrap.
+- The reference is re-anchored (x, y and heading) to the robot at reset and at each cycle wrap;
+  episode.hold_heading_max_rad keeps up to that much of its heading error at the wrap.
 - Non-foot ground contact is detected geometrically (feet-only collisions): a trunk-box corner or
   a knee below its clearance height.
 """
@@ -244,10 +245,14 @@ class GuideDogEnv(Env):
         t = self.clip_time(ex, steps)
         f = motion.frame_at(self.clip, t)
         ref = self.reference(ex, t, frame=f)
-        heading = ex.anchor.dyaw + (self._turned(ex, t) if self.turning else 0.0)
-        anchor = Anchor(robot_xy=ref.root_pos[:2], clip_xy=f.root_pos[:2], dyaw=heading, cycle=ex.anchor.cycle,
-                        clip_t=t)
+        anchor = Anchor(robot_xy=ref.root_pos[:2], clip_xy=f.root_pos[:2], dyaw=self._heading(ex, t),
+                        cycle=ex.anchor.cycle, clip_t=t)
         return ex.replace(anchor=anchor, t_ref0=t - steps * self.ctrl_dt * rate, ref_rate=rate, ref_yaw_rate=yaw_rate)
+
+    def _heading(self, ex: EnvExtras, t_clip):
+        """The anchor heading offset (rad) that continues the reference's heading at clip time
+        t_clip under a new anchor set there (frame_at's clip heading is continuous in t)."""
+        return ex.anchor.dyaw + (self._turned(ex, t_clip) if self.turning else 0.0)
 
     def clip_time(self, ex: EnvExtras, steps) -> jax.Array:
         """Clip time (s) after `steps` control steps of this episode (at rate 1 exactly
@@ -447,6 +452,11 @@ class GuideDogEnv(Env):
         t_clip = self.clip_time(ex, steps)
         cycle = jnp.floor(t_clip / self.clip_duration).astype(jnp.int32)
         new_anchor = self._anchor(qpos, t_clip)
+        hold = self.cfg.episode.hold_heading_max_rad
+        if hold > 0:  # static: keep up to `hold` rad of the heading error (config)
+            err = self._heading(ex, t_clip) - new_anchor.dyaw
+            err = jnp.arctan2(jnp.sin(err), jnp.cos(err))
+            new_anchor = new_anchor.replace(dyaw=new_anchor.dyaw + jnp.clip(err, -hold, hold))
         anchor = jax.tree_util.tree_map(lambda n, o: jnp.where(cycle > ex.anchor.cycle, n, o),
                                         new_anchor, ex.anchor)
         ex = ex.replace(anchor=anchor)
