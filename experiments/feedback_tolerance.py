@@ -104,16 +104,7 @@ def parse_args(argv=None):
         p.error("--caps must be > 0 N")
     if a.arm_tau is not None and a.arm_tau < 0:
         p.error("--arm-tau must be >= 0 s")
-    pols = {}
-    for item in a.policies:
-        label, sep, path = item.partition("=")
-        if not sep or not label:
-            p.error(f"--policy {item!r}: expected LABEL=PATH")
-        if not Path(path).is_file():
-            p.error(f"--policy {item!r}: {path} does not exist")
-        if label in pols:
-            p.error(f"--policy {item!r}: label {label} given twice")
-        pols[label] = Path(path)
+    pols = pt.parse_policy_args(a.policies, p)
     if not pols and a.tiny:
         pols = {"walking_h100": WALKING}
     if not pols:

@@ -207,6 +207,22 @@ def parse_run_overrides(items, parser) -> dict:
     return out
 
 
+def parse_policy_args(items, parser) -> dict:
+    """--policy LABEL=PATH (repeatable) -> {label: Path} in the order given; each PATH an existing
+    file, each label once."""
+    out = {}
+    for item in items or []:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            parser.error(f"--policy {item!r}: expected LABEL=PATH")
+        if not Path(path).is_file():
+            parser.error(f"--policy {item!r}: {path} does not exist")
+        if label in out:
+            parser.error(f"--policy {item!r}: label {label} given twice")
+        out[label] = Path(path)
+    return out
+
+
 def read_policy_runs(runs_dir: Path, variants, seeds, overrides: dict | None = None) -> dict:
     """{variant: {seed: run_dir}} for the run directories that hold a policy.msgpack (overrides:
     {(variant, seed): dir} from --run, used instead of RUNS_DIR/pretrain-<variant>-s<seed>)."""

@@ -198,13 +198,7 @@ def parse_args(argv=None):
     if min(a.gain_scales + a.push_scales) < 0:
         p.error("scales must be >= 0")
     a.gain_scales, a.push_scales = sorted(set(a.gain_scales)), sorted(set(a.push_scales))
-    extra = []
-    for item in a.policy:
-        label, sep, path = item.partition("=")
-        if not sep or not label or not path:
-            p.error(f"--policy {item!r}: expected LABEL=PATH")
-        extra.append((label, Path(path)))
-    a.extra = extra
+    a.extra = list(pt.parse_policy_args(a.policy, p).items())
     return a
 
 

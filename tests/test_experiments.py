@@ -11,6 +11,7 @@ renders the committed H100 policy and skips cleanly where offscreen rendering is
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -230,6 +231,26 @@ def test_feedback_tolerance_tiny(tmp_path):
     assert _png_ok(out / "feedback_tolerance.png")
     r = _script("feedback_tolerance.py", "--caps", "0", "--policy", "x=nope.msgpack")
     assert r.returncode != 0 and "--caps" in r.stderr
+
+
+def test_heading_hold_tiny(tmp_path):
+    """The bound reaches the env: the walking policy, trained with the heading re-anchored, walks
+    the tiny episodes at bound 0 and earns less per step when the reference keeps the whole heading
+    error (pi), which the root-pose term now sees; the table renders the JSON."""
+    out = tmp_path / "hh"
+    r = _script("heading_hold.py", "--tiny", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    blob = json.loads((out / "heading_hold.json").read_text())
+    res = blob["results"]["walking_h100"]
+    off, full = res["0.0"], res[repr(math.pi)]
+    assert off["ended_early"] == 0.0 and off["episode_length"]["mean"] == 40
+    assert full["return_per_step"] < off["return_per_step"]
+    rows = _rows((out / "heading_hold.md").read_text())
+    assert len(rows) == 3 and rows[1][:3] == ["walking_h100", "0", "0.00"]
+    assert rows[2][1] == "3.14" and rows[2][2] == f"{full['ended_early']:.2f}"
+    assert _png_ok(out / "heading_hold.png")
+    r = _script("heading_hold.py", "--bounds", "4", "--policy", "x=nope.msgpack")
+    assert r.returncode != 0 and "--bounds" in r.stderr
 
 
 def test_reference_speed_tiny(tmp_path):
