@@ -37,6 +37,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_tables as pt  # noqa: E402
 
+from mjx_guidedog.errors import cli_main  # noqa: E402
+
 FULL = {"bounds": [0.0, 0.05, 0.1, 0.2, math.pi], "episodes": 64, "steps": 300,
         "out_dir": pt.HERE / "results" / "hold_heading"}
 WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
@@ -84,10 +86,11 @@ def plot(results: dict, bounds, png: Path) -> None:
     from mjx_guidedog.metrics import save_figure
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    x = range(len(bounds))  # evenly spaced: the bounds span 0 to pi, most of them below 0.2
     for label, by_b in results.items():
         pts = [by_b[repr(b)] for b in bounds]
-        ax1.plot(bounds, [s["ended_early"] for s in pts], "o-", label=label)
-        ax2.errorbar(bounds, [s["yaw_rate"]["mean"] for s in pts], yerr=[s["yaw_rate"]["ci95"] for s in pts],
+        ax1.plot(x, [s["ended_early"] for s in pts], "o-", label=label)
+        ax2.errorbar(x, [s["yaw_rate"]["mean"] for s in pts], yerr=[s["yaw_rate"]["ci95"] for s in pts],
                      fmt="o-", capsize=3, label=label)
     ax2.axhline(0.0, color="k", lw=0.8, ls=":")
     ax1.set(xlabel="heading error kept at the wrap, bound (rad)", ylabel="episodes ending early",
@@ -95,13 +98,14 @@ def plot(results: dict, bounds, png: Path) -> None:
     ax2.set(xlabel="heading error kept at the wrap, bound (rad)", ylabel="mean yaw rate (rad/s, < 0 = right)",
             title="heading drift (95% CI)")
     for ax in (ax1, ax2):
-        ax.set_xscale("symlog", linthresh=0.05)
+        ax.set_xticks(list(x), [f"{b:.3g}" for b in bounds])
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, png)
 
 
+@cli_main
 def main(argv=None) -> int:
     t0 = time.time()
     a = parse_args(argv)
@@ -113,9 +117,9 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     results = {}
-    bar = Progress(len(a.policy_paths) * len(a.bounds), unit="points", desc="heading hold")
-    for label, path in a.policy_paths.items():
-        pol = policy_lib.load(path)
+    pols = {label: policy_lib.load(path) for label, path in a.policy_paths.items()}  # bad files fail first
+    bar = Progress(len(pols) * len(a.bounds), unit="points", desc="heading hold")
+    for label, pol in pols.items():
         base = evaluation.eval_env_config(pol.env_config, a.steps, a.perturb, gait_split="heldout", dr=a.dr)
         act = jax.vmap(pol.act)
         results[label] = {}

@@ -251,6 +251,10 @@ def test_heading_hold_tiny(tmp_path):
     assert _png_ok(out / "heading_hold.png")
     r = _script("heading_hold.py", "--bounds", "4", "--policy", "x=nope.msgpack")
     assert r.returncode != 0 and "--bounds" in r.stderr
+    (tmp_path / "junk.msgpack").write_bytes(b"not a policy")
+    r = _script("heading_hold.py", "--policy", f"x={tmp_path / 'junk.msgpack'}", "--out-dir", tmp_path / "none")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "junk.msgpack" in r.stderr
+    assert not (tmp_path / "none").exists()
 
 
 def test_reference_speed_tiny(tmp_path):
