@@ -130,11 +130,11 @@ class EpisodeConfig:
     # 0 re-anchors the heading fully, so a policy that turns a little each cycle is never told: the
     # walking random-push H100 policy drifts right at -0.105 rad/s with no force
     # (feedback_tolerance/by_intent/eval_none/). > 0 keeps up to that error across the wrap, so a
-    # steady drift shows in the observation's future frames and costs root-pose reward. The bound
-    # keeps the error near what a policy trained with 0 sees within a cycle: with the full error
-    # kept (pi) that policy falls within 1 s once it reaches ~0.13 rad
-    # (experiments/results/hold_heading/). Position always re-anchors (an along-track error would
-    # end the episode at max_root_pos_error within seconds).
+    # steady drift shows in the observation's future frames and costs root-pose reward. A bound
+    # rather than all of it (pi): a policy trained with 0 has only seen one cycle's error, and the
+    # H100 policy ends 44% of 10 s force-free episodes early with 0.05 rad kept and all of them
+    # with 0.2 rad (experiments/results/hold_heading/). Position always re-anchors (an along-track
+    # error would end the episode at max_root_pos_error within seconds).
     hold_heading_max_rad: float = 0.0
     max_root_pos_error: float = 1.0  # m
     max_root_rot_error: float = 1.5707963  # rad (pi/2)
