@@ -104,12 +104,8 @@ def parse_args(argv=None):
         p.error("--caps must be > 0 N")
     if a.arm_tau is not None and a.arm_tau < 0:
         p.error("--arm-tau must be >= 0 s")
-    pols = pt.parse_policy_args(a.policies, p)
-    if not pols and a.tiny:
-        pols = {"walking_h100": WALKING}
-    if not pols:
-        p.error("give at least one --policy LABEL=PATH")
-    a.policy_paths = pols
+    a.policy_paths = pt.parse_policy_args(a.policies, p, default={"walking_h100": WALKING} if a.tiny else None,
+                                          required=True)
     return a
 
 

@@ -68,12 +68,8 @@ def parse_args(argv=None):
     if not all(0.0 <= b <= math.pi for b in a.bounds):
         p.error("--bounds must be in [0, pi] rad (pi keeps the whole heading error)")
     a.bounds = sorted(set(a.bounds))
-    pols = pt.parse_policy_args(a.policies, p)
-    if not pols and a.tiny:
-        pols = {"walking_h100": WALKING}
-    if not pols:
-        p.error("give at least one --policy LABEL=PATH")
-    a.policy_paths = pols
+    a.policy_paths = pt.parse_policy_args(a.policies, p, default={"walking_h100": WALKING} if a.tiny else None,
+                                          required=True)
     return a
 
 

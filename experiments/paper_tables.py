@@ -207,9 +207,9 @@ def parse_run_overrides(items, parser) -> dict:
     return out
 
 
-def parse_policy_args(items, parser) -> dict:
+def parse_policy_args(items, parser, default: dict | None = None, required: bool = False) -> dict:
     """--policy LABEL=PATH (repeatable) -> {label: Path} in the order given; each PATH an existing
-    file, each label once."""
+    file, each label once. None given: `default` if there is one, else an error when `required`."""
     out = {}
     for item in items or []:
         label, sep, path = item.partition("=")
@@ -220,6 +220,10 @@ def parse_policy_args(items, parser) -> dict:
         if label in out:
             parser.error(f"--policy {item!r}: label {label} given twice")
         out[label] = Path(path)
+    if not out and default:
+        return dict(default)
+    if not out and required:
+        parser.error("give at least one --policy LABEL=PATH")
     return out
 
 
