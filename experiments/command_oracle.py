@@ -34,7 +34,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_tables as pt  # noqa: E402
 
-WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
+WALKING = pt.WALKING
 FULL = {"gains": [0.5, 1.0], "episodes": 100, "steps": 165, "out_dir": pt.HERE / "results" / "command_oracle"}
 TINY = {"gains": [1.0], "episodes": 4, "steps": 60, "out_dir": Path("runs") / "command_oracle_tiny"}
 INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")

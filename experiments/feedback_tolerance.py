@@ -46,7 +46,7 @@ import paper_tables as pt  # noqa: E402
 FULL = {"caps": [5.0, 10.0, 15.0, 20.0, 30.0], "episodes": 100, "steps": 165,
         "out_dir": pt.HERE / "results" / "feedback_tolerance"}
 # the committed walking H100 policy: it reaches the feedback, so the tiny numbers mean something
-WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
+WALKING = pt.WALKING
 TINY = {"caps": [5.0, 30.0], "episodes": 4, "steps": 60, "out_dir": pt.HERE / "results" / "feedback_tolerance_tiny"}
 
 

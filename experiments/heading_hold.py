@@ -41,7 +41,7 @@ from mjx_guidedog.errors import cli_main  # noqa: E402
 
 FULL = {"bounds": [0.0, 0.05, 0.1, 0.2, math.pi], "episodes": 64, "steps": 300,
         "out_dir": pt.HERE / "results" / "hold_heading"}
-WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
+WALKING = pt.WALKING
 TINY = {"bounds": [0.0, math.pi], "episodes": 4, "steps": 40, "out_dir": pt.HERE / "results" / "hold_heading_tiny"}
 
 
@@ -125,7 +125,7 @@ def main(argv=None) -> int:
             run = evaluation.make_evaluator(env, a.episodes, a.steps, lambda _, obs, key: act(obs))
             per = jax.device_get(run(None, jax.random.PRNGKey(a.seed)))
             s = evaluation.summarize(per)
-            s["ended_early"] = float((per["episode_length"] < a.steps).mean())
+            s["ended_early"] = s["fell"]["mean"]  # not at the time limit (evaluation.make_evaluator)
             s["return_per_step"] = float((per["episode_return"] / per["episode_length"].clip(1)).mean())
             results[label][repr(b)] = s
             bar.update(1, label=label, bound=f"{b:.3g}")

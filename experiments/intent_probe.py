@@ -46,7 +46,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_tables as pt  # noqa: E402
 
-WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
+WALKING = pt.WALKING
 FULL = {"episodes": 300, "steps": 165, "probe_steps": 3000, "out_dir": pt.HERE / "results" / "intent_probe"}
 TINY = {"episodes": 8, "steps": 60, "probe_steps": 200, "out_dir": Path("runs") / "intent_probe_tiny"}
 CLASSES = ("none", "pull_back", "push_forward", "twist_left", "twist_right")

@@ -80,6 +80,10 @@ FULL = {"preset": "gpu", "seeds": [0, 1, 2], "episodes": 100, "eval_steps": 600,
 
 
 # ------------------------------------------------------------------------------ shared helpers
+# the committed walking H100 policy: the default of the tiny (CI) follow / heading experiments
+WALKING = HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
+
+
 def run_name(variant: str, seed: int) -> str:
     return f"pretrain-{variant}-s{seed}"  # the train CLI's default run name
 

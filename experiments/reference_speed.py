@@ -36,7 +36,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_tables as pt  # noqa: E402
 
-WALKING = pt.HERE / "results" / "pretrain_gpu_h100_random_rsi" / "policy.msgpack"
+WALKING = pt.WALKING
 FULL = {"rates": [0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.2], "yaw_rates": [], "episodes": 100, "steps": 300,
         "out_dir": pt.HERE / "results" / "reference_speed"}
 TINY = {"rates": [0.8, 1.0], "yaw_rates": [0.4], "episodes": 2, "steps": 20,
