@@ -94,10 +94,7 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
-    base = TINY if a.tiny else FULL
-    for k in ("caps", "episodes", "steps", "out_dir"):
-        if getattr(a, k) is None:
-            setattr(a, k, base[k])
+    pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.episodes < 1 or a.steps < 40:
         p.error("--episodes must be >= 1 and --steps >= 40 (the feedback begins after 1 s = 30 steps)")
     if min(a.caps) <= 0:

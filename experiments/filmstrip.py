@@ -196,10 +196,7 @@ def parse_args(argv=None):
     p.add_argument("--arrow-m-per-n", type=float, default=0.02)
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
-    base = TINY if a.tiny else FULL
-    for k in ("frames", "steps", "candidates", "width", "height", "out"):
-        if getattr(a, k) is None:
-            setattr(a, k, base[k])
+    pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.frames < 1 or a.steps < 1 or a.candidates < 1 or a.width < 16 or a.height < 16:
         p.error("--frames, --steps, --candidates must be >= 1 and the image at least 16 x 16")
     return a

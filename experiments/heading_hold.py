@@ -59,10 +59,7 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
-    base = TINY if a.tiny else FULL
-    for k in ("bounds", "episodes", "steps", "out_dir"):
-        if getattr(a, k) is None:
-            setattr(a, k, base[k])
+    pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.episodes < 2 or a.steps < 1:
         p.error("--episodes must be >= 2 and --steps >= 1")
     if not all(0.0 <= b <= math.pi for b in a.bounds):

@@ -71,10 +71,7 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
-    base = TINY if a.tiny else FULL
-    for k in ("episodes", "steps", "probe_steps", "out_dir"):
-        if getattr(a, k) is None:
-            setattr(a, k, base[k])
+    pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.episodes < 4 or a.steps < 40:
         p.error("--episodes must be >= 4 (a quarter is the test split) and --steps >= 40 (the feedback begins at step 30)")
     if not 1 <= a.window <= 64 or a.probe_steps < 1:

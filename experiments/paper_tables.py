@@ -211,6 +211,14 @@ def parse_run_overrides(items, parser) -> dict:
     return out
 
 
+def fill_unset(args, sizes: dict) -> None:
+    """Each size flag left at None (not given) takes the script's TINY or FULL value (sizes),
+    so --tiny only changes what the user did not set."""
+    for k, v in sizes.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+
+
 def parse_policy_args(items, parser, default: dict | None = None, required: bool = False) -> dict:
     """--policy LABEL=PATH (repeatable) -> {label: Path} in the order given; each PATH an existing
     file, each label once. None given: `default` if there is one, else an error when `required`."""
@@ -442,10 +450,7 @@ def parse_args(argv=None):
                         "instead of RUNS_DIR/pretrain-VARIANT-sSEED; repeatable")
     a = p.parse_args(argv)
     a.run_overrides = parse_run_overrides(a.runs, p)
-    base = TINY if a.tiny else FULL
-    for k in ("preset", "seeds", "episodes", "eval_steps", "jobs", "runs_dir", "out_dir", "sets"):
-        if getattr(a, k) is None:
-            setattr(a, k, base[k])
+    fill_unset(a, TINY if a.tiny else FULL)
     if a.episodes < 2 or a.eval_steps < 1 or (a.steps is not None and a.steps < 1):
         p.error("--episodes must be >= 2, --eval-steps and --steps >= 1")
     if len(set(a.seeds)) != len(a.seeds):

@@ -56,10 +56,7 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
-    base = TINY if a.tiny else FULL
-    for k in ("rates", "yaw_rates", "episodes", "steps", "out_dir"):
-        if getattr(a, k) is None:
-            setattr(a, k, base[k])
+    pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.episodes < 1 or a.steps < 1:
         p.error("--episodes and --steps must be >= 1")
     if not a.rates or min(a.rates) <= 0:

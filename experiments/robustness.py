@@ -189,10 +189,7 @@ def parse_args(argv=None):
     p.add_argument("--dr", action="store_true", help="domain randomisation on")
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
-    base = TINY if a.tiny else FULL
-    for k in ("runs_dir", "seeds", "episodes", "steps", "gain_scales", "push_scales", "out_dir"):
-        if getattr(a, k) is None:
-            setattr(a, k, base[k])
+    pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.episodes < 2 or a.steps < 1:
         p.error("--episodes must be >= 2 and --steps >= 1")
     if min(a.gain_scales + a.push_scales) < 0:
