@@ -550,6 +550,32 @@ def test_reactive_feedback_force_vanishes_when_the_robot_follows():
             assert float(jnp.linalg.norm(p.handle_force(ps, jnp.asarray(0.0), pos, vel, cap=7.5))) == pytest.approx(7.5, rel=1e-4)
 
 
+def test_follow_velocity_reward_is_the_trunk_against_the_hand_while_the_person_acts():
+    """reward/follow_vel of each step = exp(-|v_trunk - v_hand|^2 / scale^2) with the hand
+    velocity of the feedback that acted in that step (the force's), 1 while no person acts."""
+    from mjx_guidedog.env import EnvConfig, GuideDogEnv
+    from mjx_guidedog.env.config import PerturbConfig, RewardConfig
+
+    cfg = EnvConfig(perturb=PerturbConfig(mode="feedback", feedback_model="reactive", feedback_off_s=(0.1, 0.1),
+                                          feedback_on_s=(0.3, 0.3)),
+                    reward=RewardConfig(w_follow_vel=0.2, follow_vel_scale_mps=0.3))
+    env = GuideDogEnv(cfg, num_envs=1)
+    step = jax.jit(env.step)
+    state = env.reset(jax.random.PRNGKey(0))
+    seen = {True: 0, False: 0}
+    for _ in range(20):
+        fb = state.info["env"].perturb.feedback
+        nxt = step(state, jnp.zeros(12))
+        assert not bool(nxt.done)
+        active = bool(fb.interval.active)
+        err = np.sum((np.asarray(nxt.pipeline_state.qvel[0:2]) - np.asarray(fb.hand_vel)) ** 2)
+        want = np.exp(-err / 0.09) if active else 1.0
+        assert float(nxt.metrics["reward/follow_vel"]) == pytest.approx(want, rel=1e-4, abs=1e-6)
+        seen[active] += 1
+        state = nxt
+    assert seen[True] >= 5 and seen[False] >= 2  # both branches ran
+
+
 def test_the_arm_filter_goes_along_with_the_handle_sway():
     """feedback_arm_tau_s > 0: a handle that swings sideways +-3 cm and wobbles +-0.08 rad in
     heading at the 1.6 Hz stride frequency, on a steady 0.9 m/s walk, with an intent of zero

@@ -66,10 +66,23 @@ def test_weights_pretrain_and_finetune():
             ft.w_height) == (0.45, 0.04, 0.2, 0.15, 0.1, 0.05, 0.01)
     terms = {k: 0.0 for k in rewards.TERMS} | {"force": 1.0, "height": 1.0}
     assert float(rewards.weighted_sum(terms, ft)) == pytest.approx(0.06)
-    assert pre.w_follow == 0 and ft.w_follow == 0  # the follow term is ours (residual stage) only
+    assert pre.w_follow == 0 and ft.w_follow == 0  # the follow terms are ours (residual stage) only
+    assert pre.w_follow_vel == 0 and ft.w_follow_vel == 0
 
 
 def test_follow_term():
     assert float(rewards.follow(0.0, 10.0)) == pytest.approx(1.0)
     assert float(rewards.follow(10.0, 10.0)) == pytest.approx(math.exp(-1.0), rel=1e-6)
     assert float(rewards.follow(20.0, 10.0)) == pytest.approx(math.exp(-4.0), rel=1e-5)
+
+
+def test_follow_velocity_term():
+    v, hand = np.array([0.9, 0.0]), np.array([0.5, 0.3])  # |dv|^2 = 0.16 + 0.09 = 0.25
+    assert float(rewards.follow_velocity(v, hand, True, 0.3)) == pytest.approx(math.exp(-0.25 / 0.09), rel=1e-5)
+    assert float(rewards.follow_velocity(hand, hand, True, 0.3)) == pytest.approx(1.0)
+    assert float(rewards.follow_velocity(v, hand, False, 0.3)) == 1.0  # no person acting: nothing to follow
+    w = RewardConfig(w_follow_vel=0.2)
+    assert float(rewards.weighted_sum({k: 0.0 for k in rewards.TERMS} | {"follow_vel": 1.0}, w)) == pytest.approx(0.2)
+    assert w.max_step_reward == pytest.approx(1.2)
+    for bad in ({"follow_vel_scale_mps": 0.0}, {"follow_scale_n": 0.0}):
+        assert "must be > 0" in RewardConfig(**bad).validate()

@@ -65,19 +65,30 @@ class RewardConfig:
     # person's force at the handle (gait + feedback). 0 in pre-training and in the paper's eq. 2.
     w_follow: float = 0.0
     follow_scale_n: float = 10.0
+    # Follow-velocity term (residual stage, reactive feedback only): while the person acts,
+    # exp(-(|v_trunk - v_hand| / follow_vel_scale_mps)^2) with v_hand the hand's intended world
+    # velocity (m/s, x-y); 1 otherwise. Why: when the robot does not follow, the damper alone gives
+    # 30 N s/m x 0.3-0.4 m/s = 9-12 N from the onset, so under a lower cap the force term is flat
+    # whatever the robot does (a walking base feels the 3 N cap even
+    # with no intent: experiments/results/feedback_tolerance/low_caps/). The velocity error is
+    # the part of the force that does not saturate, and it is what following drives to zero.
+    w_follow_vel: float = 0.0
+    follow_vel_scale_mps: float = 0.3
 
     def validate(self):
         ks = (self.k_pose, self.k_joint_vel, self.k_end_effector, self.k_root_pose, self.k_root_vel,
               self.force_lambda, self.height_lambda, self.follow_scale_n)
         if min(ks) < 0:
             return "reward scales and lambdas must be >= 0"
+        if self.follow_scale_n <= 0 or self.follow_vel_scale_mps <= 0:
+            return "reward.follow_scale_n (N) and reward.follow_vel_scale_mps (m/s) must be > 0"
         return None
 
     @property
     def max_step_reward(self) -> float:
         """Largest possible reward per step (every term = 1): normalises returns."""
         return (self.w_pose + self.w_joint_vel + self.w_end_effector + self.w_root_pose
-                + self.w_root_vel + self.w_force + self.w_height + self.w_follow)
+                + self.w_root_vel + self.w_force + self.w_height + self.w_follow + self.w_follow_vel)
 
 
 FINETUNE_REWARD = RewardConfig(w_pose=0.45, w_joint_vel=0.04, w_end_effector=0.2, w_root_pose=0.15,

@@ -555,6 +555,9 @@ class GuideDogEnv(Env):
             "height": rewards.height(qpos[2], fb.ref_height, rc.height_lambda),
             "follow": rewards.follow(jnp.linalg.norm(jnp.zeros(3) if handle_force is None else handle_force),
                                      rc.follow_scale_n),
+            # only the reactive model has a hand with an intended velocity
+            "follow_vel": rewards.follow_velocity(qvel[0:2], fb.hand_vel, fb.interval.active & self.perturber.reactive,
+                                                  rc.follow_vel_scale_mps),
         }
 
     def _handle(self, qpos):

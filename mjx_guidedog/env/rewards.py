@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from .. import quat as Q
 
-TERMS = ("pose", "joint_vel", "end_effector", "root_pose", "root_vel", "force", "height", "follow")
+TERMS = ("pose", "joint_vel", "end_effector", "root_pose", "root_vel", "force", "height", "follow", "follow_vel")
 
 
 def pose(q, q_ref, k=5.0):
@@ -62,8 +62,15 @@ def follow(handle_force_norm, scale_n):
     return jnp.exp(-jnp.square(handle_force_norm / scale_n))
 
 
+def follow_velocity(v_xy, hand_v_xy, active, scale_mps):
+    """exp(-(|v - v_hand| / scale)^2) while the person acts (`active`), else 1: how closely the
+    trunk's world x-y velocity (m/s) matches the one the person's hand asks for."""
+    err = jnp.sum(jnp.square(v_xy - hand_v_xy)) / scale_mps ** 2
+    return jnp.where(active, jnp.exp(-err), 1.0)
+
+
 def weighted_sum(terms: dict[str, jax.Array], cfg) -> jax.Array:
     w = {"pose": cfg.w_pose, "joint_vel": cfg.w_joint_vel, "end_effector": cfg.w_end_effector,
          "root_pose": cfg.w_root_pose, "root_vel": cfg.w_root_vel, "force": cfg.w_force,
-         "height": cfg.w_height, "follow": cfg.w_follow}
+         "height": cfg.w_height, "follow": cfg.w_follow, "follow_vel": cfg.w_follow_vel}
     return sum(w[k] * terms[k] for k in TERMS)

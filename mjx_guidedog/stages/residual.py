@@ -16,7 +16,9 @@ the imitation terms at 0.45 / 0.04 / 0.2 / 0.15 / 0.1) plus a follow term r_foll
 exp(-(|F_handle| / follow_scale_n)^2) (weight w_follow): the person's force at the handle, which
 the reactive feedback model makes vanish exactly when the robot moves as the person intends (the
 paper's r_f only sees the force through the joint torques, and rewards resisting it as much as
-yielding). Training runs under reactive feedback forces and random pushes.
+yielding). Optionally (reward.w_follow_vel, 0 by default) a follow-velocity term: the trunk's
+velocity against the hand's intended one while the person acts, the part of the force that does
+not saturate at a low force cap. Training runs under reactive feedback forces and random pushes.
 
 ONE jitted step per iteration updates both parameter sets: it scans the env steps (collecting the
 residual's transitions and, per env, a ring of the last `window` torques and labels), inserts the
