@@ -86,3 +86,8 @@ def test_follow_velocity_term():
     assert w.max_step_reward == pytest.approx(1.2)
     for bad in ({"follow_vel_scale_mps": 0.0}, {"follow_scale_n": 0.0}):
         assert "must be > 0" in RewardConfig(**bad).validate()
+
+
+def test_every_term_has_one_weight():
+    """weighted_sum and max_step_reward read the same map: a new term needs one weight, in one place."""
+    assert tuple(RewardConfig().weights) == rewards.TERMS

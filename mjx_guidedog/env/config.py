@@ -69,15 +69,15 @@ class RewardConfig:
     # exp(-(|v_trunk - v_hand| / follow_vel_scale_mps)^2) with v_hand the hand's intended world
     # velocity (m/s, x-y); 1 otherwise. Why: when the robot does not follow, the damper alone gives
     # 30 N s/m x 0.3-0.4 m/s = 9-12 N from the onset, so under a lower cap the force term is flat
-    # whatever the robot does (a walking base feels the 3 N cap even
-    # with no intent: experiments/results/feedback_tolerance/low_caps/). The velocity error is
-    # the part of the force that does not saturate, and it is what following drives to zero.
+    # whatever the robot does (a walking base feels the 3 N cap even with no intent:
+    # experiments/results/feedback_tolerance/low_caps/). The velocity error is the part of the
+    # force that does not saturate, and it is what following drives to zero.
     w_follow_vel: float = 0.0
     follow_vel_scale_mps: float = 0.3
 
     def validate(self):
         ks = (self.k_pose, self.k_joint_vel, self.k_end_effector, self.k_root_pose, self.k_root_vel,
-              self.force_lambda, self.height_lambda, self.follow_scale_n)
+              self.force_lambda, self.height_lambda)
         if min(ks) < 0:
             return "reward scales and lambdas must be >= 0"
         if self.follow_scale_n <= 0 or self.follow_vel_scale_mps <= 0:
@@ -85,10 +85,16 @@ class RewardConfig:
         return None
 
     @property
+    def weights(self) -> dict[str, float]:
+        """Each reward term's weight, keyed by its name in rewards.TERMS."""
+        return {"pose": self.w_pose, "joint_vel": self.w_joint_vel, "end_effector": self.w_end_effector,
+                "root_pose": self.w_root_pose, "root_vel": self.w_root_vel, "force": self.w_force,
+                "height": self.w_height, "follow": self.w_follow, "follow_vel": self.w_follow_vel}
+
+    @property
     def max_step_reward(self) -> float:
         """Largest possible reward per step (every term = 1): normalises returns."""
-        return (self.w_pose + self.w_joint_vel + self.w_end_effector + self.w_root_pose
-                + self.w_root_vel + self.w_force + self.w_height + self.w_follow + self.w_follow_vel)
+        return sum(self.weights.values())
 
 
 FINETUNE_REWARD = RewardConfig(w_pose=0.45, w_joint_vel=0.04, w_end_effector=0.2, w_root_pose=0.15,

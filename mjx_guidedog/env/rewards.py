@@ -70,7 +70,5 @@ def follow_velocity(v_xy, hand_v_xy, active, scale_mps):
 
 
 def weighted_sum(terms: dict[str, jax.Array], cfg) -> jax.Array:
-    w = {"pose": cfg.w_pose, "joint_vel": cfg.w_joint_vel, "end_effector": cfg.w_end_effector,
-         "root_pose": cfg.w_root_pose, "root_vel": cfg.w_root_vel, "force": cfg.w_force,
-         "height": cfg.w_height, "follow": cfg.w_follow, "follow_vel": cfg.w_follow_vel}
+    w = cfg.weights  # RewardConfig
     return sum(w[k] * terms[k] for k in TERMS)
