@@ -17,6 +17,7 @@ ended with block_until_ready.
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import sys
 import time
@@ -202,6 +203,13 @@ def bench_redq(batches: list[int], heads: int, updates: int = 10, repeats: int =
     return rows
 
 
+def _sig(x: float, digits: int = 3) -> str:
+    """x to `digits` significant figures, no exponent: a CPU's 0.002 TFLOP/s must not print as 0.00."""
+    if x <= 0 or not math.isfinite(x):
+        return f"{x:.2f}"
+    return f"{x:,.{max(0, digits - 1 - math.floor(math.log10(x)))}f}"
+
+
 def redq_table(rows, device: str) -> str:
     hidden = rows[0]["critic_hidden"] if rows else []
     dtype = rows[0]["critic_dtype"] if rows else "float32"
@@ -213,7 +221,7 @@ def redq_table(rows, device: str) -> str:
     for r in rows:
         lines.append(f"| {r['heads']} | {r['batch']} | {r['vmapped_ups']:,.1f} | {r['vmapped_ups'] * r['batch']:,.0f} | "
                      f"{r['loop_ups']:,.1f} | {r['loop_ups'] * r['batch']:,.0f} | {r['ratio']:.1f}x | {r['flops'] / 1e9:,.2f} | "
-                     f"{r['vmapped_ups'] * r['flops'] / 1e12:,.2f} | {r['loop_ups'] * r['flops'] / 1e12:,.2f} |")
+                     f"{_sig(r['vmapped_ups'] * r['flops'] / 1e12)} | {_sig(r['loop_ups'] * r['flops'] / 1e12)} |")
     lines += ["", "FLOPs: dense layers only (`bench.critic_update_flops`: actor forward on the next observations, "
               "M target heads forward, N critics forward + backward at 2x forward), the same arithmetic in both paths; "
               "where the Python loop already runs at a large fraction of the device's matmul rate, no fusion over "

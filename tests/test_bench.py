@@ -3,7 +3,12 @@
 import subprocess
 import sys
 
-from mjx_guidedog.bench import critic_update_flops
+from mjx_guidedog.bench import _sig, critic_update_flops
+
+
+def test_rates_keep_three_significant_figures():
+    # a 2-core CPU does ~0.002 TFLOP/s at the tiny batches: two decimals printed 0.00, a rate of zero
+    assert [_sig(x) for x in (0.00213, 3.14159, 123.456, 1234.5, 0.0)] == ["0.00213", "3.14", "123", "1,234", "0.00"]
 
 
 def test_critic_update_flops_by_hand():
