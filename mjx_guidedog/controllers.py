@@ -79,6 +79,12 @@ def compose(a_base, delta, prob, scale: float, gate: bool):
     return a
 
 
+def correction_cost(a, a_base, scale: float):
+    """mean over the 12 joints of ((a - a_base) / scale)^2: the applied correction against its
+    largest size, in [0, 1] (after the gate and the clip to [-1, 1]; command entries excluded)."""
+    return jnp.mean(jnp.square((a[..., :12] - a_base) / scale), -1)
+
+
 @dataclasses.dataclass(frozen=True)
 class ClassifierHook:
     """A frozen classifier streamed over the env's joint torques."""

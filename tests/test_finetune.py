@@ -185,6 +185,32 @@ def test_residual_commands_the_reference(base_policy):
     assert 0.6 <= float(metrics["reference_rate"]) <= 1.2
 
 
+def test_correction_weight_charges_the_applied_correction(base_policy):
+    """correction_weight w: each stored transition's reward is the env's minus w * the mean square
+    of the applied joint correction over its largest size (the same actions and env steps with
+    w = 0 and w = 0.5: exploration does not read the reward); the cost is in (0, w] and logged."""
+    from mjx_guidedog.controllers import correction_cost
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog.stages import pretrained, residual
+
+    smoke = residual.PRESETS["smoke"]
+    rewards, costs = [], []
+    for w in (0.0, 0.5):
+        cfg = dataclasses.replace(smoke, init=str(base_policy), gate_by_classifier=False, correction_weight=w)
+        trainer = residual.ResidualTrainer(cfg, pretrained.load(base_policy), None)
+        ts, m = trainer.collect_random(trainer.init(jax.random.PRNGKey(0)))
+        n = int(ts.buffer.size)
+        rewards.append(np.asarray(ts.buffer.data.reward[:n]))
+        costs.append(float(m["correction_cost"]))
+    cost = rewards[0] - rewards[1]
+    assert costs[0] == 0.0 and np.all(cost > 0) and np.all(cost <= 0.5 + 1e-6)
+    np.testing.assert_allclose(cost.mean(), costs[1], rtol=1e-4)
+    a_base = jnp.zeros((1, 12))
+    np.testing.assert_allclose(correction_cost(jnp.full((1, 14), 0.15), a_base, 0.3), [0.25])  # half size
+    with pytest.raises(GuidedogInputError, match="correction_weight must be >= 0"):
+        config_lib.override(smoke, ["correction_weight=-0.1"])
+
+
 def test_push_window_shifts_and_restarts_at_an_episode_end():
     from mjx_guidedog.controllers import push_window
 

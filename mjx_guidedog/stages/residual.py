@@ -18,7 +18,8 @@ the reactive feedback model makes vanish exactly when the robot moves as the per
 paper's r_f only sees the force through the joint torques, and rewards resisting it as much as
 yielding). Optionally (reward.w_follow_vel, 0 by default) a follow-velocity term: the trunk's
 velocity against the hand's intended one while the person acts, the part of the force that does
-not saturate at a low force cap. Training runs under reactive feedback forces and random pushes.
+not saturate at a low force cap; and (correction_weight, 0 by default) a cost on the size of the
+applied correction. Training runs under reactive feedback forces and random pushes.
 
 ONE jitted step per iteration updates both parameter sets: it scans the env steps (collecting the
 residual's transitions and, per env, a ring of the last `window` torques and labels), inserts the
@@ -46,8 +47,8 @@ from ..agents import classifier as clf
 from ..agents import normalizer as nz
 from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
-from ..controllers import (ClassifierHook, PolicyController, ResidualController, compose, push_window,
-                           residual_observation)
+from ..controllers import (ClassifierHook, PolicyController, ResidualController, compose, correction_cost,
+                           push_window, residual_observation)
 from ..env import FINETUNE_PERTURB, BatchedEnv, EnvConfig, EpisodeConfig, GuideDogEnv, RandomizationConfig, RewardConfig
 from ..env.guidedog import BASE_OBS_DIM, COMMAND_DIM
 from ..errors import GuidedogInputError
@@ -62,6 +63,12 @@ class ResidualConfig:
     init: str = ""  # the frozen pre-trained run / policy (required)
     classifier: str = ""  # a classifier.msgpack to start from; "" = a fresh LSTM
     residual_scale: float = 0.3  # largest correction, normalised action units
+    # reward cost of the applied joint correction: correction_weight * mean_j ((a - a_base) /
+    # residual_scale)^2, in [0, correction_weight] per step (the imitation terms sum to <= 0.94).
+    # Residual RL keeps corrections small this way; at a low force cap the follow terms give
+    # little, and unpenalised corrections grew and cost the walk (experiments/results/STAGE3_LOG.md).
+    # The reference command entries are not charged. The env's episode_return leaves it out.
+    correction_weight: float = 0.0
     gate_by_classifier: bool = True
     classifier_window: int = 32  # control steps (a fresh classifier; a loaded one keeps its own)
     classifier_hidden: int = 64
@@ -94,6 +101,10 @@ class ResidualConfig:
             return "label_steps must be in [1, classifier_window]"
         if self.obs_window < 0:
             return "obs_window must be >= 0"
+        if not self.residual_scale > 0:
+            return "residual_scale must be > 0"
+        if self.correction_weight < 0:
+            return "correction_weight must be >= 0"
         if not self.classifier and self.obs_window > self.classifier_window:
             return "obs_window must be at most classifier_window (the fresh classifier's window)"
         return None
@@ -256,12 +267,14 @@ class ResidualTrainer(MeshParallel):
             next_win = jnp.where(done[:, None, None], fring[:, -K:], new_ring[:, -K:]) if K else None
             next_res, _ = residual_observation(self.base_actor, self.base_norm, nxt.info["last_obs"], p_for_next, next_win)
             failure = nxt.done * (1.0 - nxt.info["truncation"])
-            tr = replay.Transition(obs=res_obs, action=delta, reward=nxt.reward, next_obs=next_res, discount=1.0 - failure)
+            cost = c.correction_weight * correction_cost(a, a_base, c.residual_scale)
+            tr = replay.Transition(obs=res_obs, action=delta, reward=nxt.reward - cost, next_obs=next_res,
+                                   discount=1.0 - failure)
             fring = new_ring  # (a zeroed ring is never a labelled window: age restarts at 0)
             lring = jnp.concatenate([lring[:, 1:], nxt.metrics["label"][:, None]], 1)
             age = jnp.where(done, 0, age + 1)
             lab = nxt.metrics["label"]
-            m = {"reward": nxt.reward, "done": nxt.done, "fell": nxt.metrics["fell"],
+            m = {"reward": nxt.reward - cost, "correction_cost": cost, "done": nxt.done, "fell": nxt.metrics["fell"],
                  "ep_return_sum": nxt.metrics["episode_return"], "ep_length_sum": nxt.metrics["episode_length"],
                  "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"],
                  "handle_force": nxt.metrics["handle_force"], "residual": jnp.mean(jnp.abs(a[..., :12] - a_base), -1),
@@ -291,6 +304,7 @@ class ResidualTrainer(MeshParallel):
                    "ep_return_sum": s("ep_return_sum"), "ep_length_sum": s("ep_length_sum"),
                    "forward_speed": mean(ms["forward_speed"]), "unstable": s("unstable"),
                    "handle_force": mean(ms["handle_force"]), "residual_size": mean(ms["residual"]),
+                   "correction_cost": mean(ms["correction_cost"]),
                    "reference_rate": mean(ms["ref_rate"]), "reference_abs_yaw_rate": mean(ms["ref_yaw_rate"]),
                    "p_when_human": s("p_human_sum") / jnp.maximum(s("human_steps"), 1.0),
                    "p_when_not": s("p_other_sum") / jnp.maximum(n_steps - s("human_steps"), 1.0),
