@@ -270,13 +270,13 @@ class ResidualTrainer(MeshParallel):
             next_res, _ = residual_observation(self.base_actor, self.base_norm, nxt.info["last_obs"], p_for_next, next_win)
             failure = nxt.done * (1.0 - nxt.info["truncation"])
             cost = c.correction_weight * correction_cost(a, a_base, c.residual_scale)
-            tr = replay.Transition(obs=res_obs, action=delta, reward=nxt.reward - cost, next_obs=next_res,
-                                   discount=1.0 - failure)
+            reward = nxt.reward - cost  # what the residual learns from (the env's episode_return omits the cost)
+            tr = replay.Transition(obs=res_obs, action=delta, reward=reward, next_obs=next_res, discount=1.0 - failure)
             fring = new_ring  # (a zeroed ring is never a labelled window: age restarts at 0)
             lring = jnp.concatenate([lring[:, 1:], nxt.metrics["label"][:, None]], 1)
             age = jnp.where(done, 0, age + 1)
             lab = nxt.metrics["label"]
-            m = {"reward": nxt.reward - cost, "correction_cost": cost, "done": nxt.done, "fell": nxt.metrics["fell"],
+            m = {"reward": reward, "correction_cost": cost, "done": nxt.done, "fell": nxt.metrics["fell"],
                  "ep_return_sum": nxt.metrics["episode_return"], "ep_length_sum": nxt.metrics["episode_length"],
                  "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"],
                  "handle_force": nxt.metrics["handle_force"], "residual": jnp.mean(jnp.abs(a[..., :12] - a_base), -1),
