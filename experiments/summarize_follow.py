@@ -20,6 +20,11 @@ ROWS = (("follow", "force", "mean force magnitude at the handle during feedback 
         ("follow", "fell_rate", "falls in the feedback episodes"),
         ("random_push", "episode_return", "return under random pushes (600 steps)"),
         ("random_push", "fell_rate", "falls under random pushes"))
+# rows shown only where a controller recorded them (the residual's deterministic correction, in
+# follow_eval.json files written since it was measured; "-" for the base policy, which has none)
+OPTIONAL_ROWS = (("follow", "correction_feedback", "mean correction abs(a - a_base) during feedback (deterministic, action units)"),
+                 ("follow", "correction_free", "mean correction abs(a - a_base) outside the feedback (deterministic)"),
+                 ("random_push", "correction", "mean correction abs(a - a_base) under random pushes (deterministic)"))
 INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")
 
 
@@ -69,6 +74,10 @@ def tables(res: dict, names) -> list[str]:
     lines = ["| quantity | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for group, key, label in ROWS:
         lines.append(f"| {label} | " + " | ".join(_cell(res[n][group][key]) for n in names) + " |")
+    for group, key, label in OPTIONAL_ROWS:
+        if any(key in res[n][group] for n in names):
+            lines.append(f"| {label} | " + " | ".join(_cell(res[n][group][key]) if key in res[n][group] else "-"
+                                                     for n in names) + " |")
     lines += ["", "Per intent (episodes; force N; motion along the command; falls by cause, fall_cause in "
               "mjx_guidedog/follow_eval.py):", "",
               "| intent | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]

@@ -144,6 +144,13 @@ class ResidualController:
             ring = jnp.zeros((num_envs, self.obs_window, dim))
         return self.classifier.init(num_envs), ring
 
+    def base_action(self, carry, state):
+        """The frozen base's own action in this state: what the correction is measured against
+        (follow_eval's deterministic correction size, which training's residual_size cannot show:
+        that one includes the exploration noise)."""
+        return residual_observation(self.base_actor, self.base_norm, state.obs, state.info["env"].classifier,
+                                    carry[1])[1]
+
     def act(self, carry, state, key):
         prob = state.info["env"].classifier
         res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob, carry[1])

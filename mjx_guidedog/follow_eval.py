@@ -13,6 +13,10 @@ for 4 s through the handle spring-damper. Per episode:
   followed         along_command > 0 (moved in the commanded direction)
   fall_cause       index into FALL_CAUSES of what ended the episode before its time limit (the
                    env's fail/* flags, first set one), -1 if it did not end early
+  correction_feedback / correction_free   (controllers with a base_action, the residual) mean
+                   over the 12 joints of |a - a_base| while the feedback acts / outside it, in
+                   normalised action units (the training log's residual_size, but of the
+                   deterministic policy, without the exploration noise)
 Random-push episodes (600 steps, pushes as in training): the imitation return and the fall rate,
 which the follow behaviour must not cost.
 """
@@ -56,13 +60,15 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
         carry = controller.init(episodes)
         z = jnp.zeros(episodes)
         acc0 = dict(alive=jnp.ones(episodes, bool), n=z, force=z, along=z, intent=jnp.zeros(episodes, jnp.int32),
-                    length=z, ret=z, cause=jnp.full(episodes, -1, jnp.int32))
+                    length=z, ret=z, cause=jnp.full(episodes, -1, jnp.int32), corr_on=z, corr_off=z, n_off=z)
+        measure = hasattr(controller, "base_action")
 
         def body(c, k):
             state, carry, acc = c
             fb = state.info["env"].perturb.feedback
             active = fb.interval.active & acc["alive"]
             a = controller.act(carry, state, k)
+            corr = jnp.mean(jnp.abs(a[..., :12] - controller.base_action(carry, state)), -1) if measure else z
             nxt = jax.vmap(env.step)(state, a)
             carry, nxt = controller.observe(carry, nxt)
             # along-command motion, from the state the step ends in (before any auto-reset: the
@@ -87,14 +93,19 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
                 intent=jnp.where(ok, fb.intent, acc["intent"]),
                 length=acc["length"] + alive, ret=acc["ret"] + alive * nxt.reward,
                 alive=alive & (nxt.done == 0),
+                corr_on=acc["corr_on"] + f * corr, corr_off=acc["corr_off"] + (alive & ~fb.interval.active) * corr,
+                n_off=acc["n_off"] + (alive & ~fb.interval.active),
             )
             return (nxt, carry, new), None
 
         (_, _, acc), _ = jax.lax.scan(body, (state, carry, acc0), jax.random.split(k_act, steps))
         n = jnp.maximum(acc["n"], 1.0)
-        return dict(force=acc["force"] / n, along_command=acc["along"] / n, followed=(acc["along"] > 0) & (acc["n"] > 0),
-                    feedback_steps=acc["n"], intent=acc["intent"], episode_length=acc["length"], episode_return=acc["ret"],
-                    fall_cause=acc["cause"])
+        out = dict(force=acc["force"] / n, along_command=acc["along"] / n, followed=(acc["along"] > 0) & (acc["n"] > 0),
+                   feedback_steps=acc["n"], intent=acc["intent"], episode_length=acc["length"], episode_return=acc["ret"],
+                   fall_cause=acc["cause"])
+        if measure:
+            out.update(correction_feedback=acc["corr_on"] / n, correction_free=acc["corr_off"] / jnp.maximum(acc["n_off"], 1.0))
+        return out
 
     return jax.jit(run)
 
@@ -108,6 +119,9 @@ def follow_summary(per: dict, steps: int) -> dict:
         v = per[k][has]
         out[k] = {"mean": float(v.mean()) if len(v) else float("nan"), "std": float(v.std()) if len(v) else float("nan")}
     out["followed_rate"] = float(per["followed"][has].mean()) if has.any() else float("nan")
+    if "correction_feedback" in per:
+        out["correction_feedback"] = float(per["correction_feedback"][has].mean()) if has.any() else float("nan")
+        out["correction_free"] = float(per["correction_free"].mean())
     for i, name in enumerate(INTENT_NAMES):
         m = has & (per["intent"] == i)
         out[f"{name}_along"] = float(per["along_command"][m].mean()) if m.any() else float("nan")
@@ -137,6 +151,8 @@ def evaluate_controller(env_cfg: EnvConfig, make_controller, episodes: int = 100
     per = jax.device_get(run(jax.random.PRNGKey(seed + 1)))
     push = summarize({"episode_return": per["episode_return"], "episode_length": per["episode_length"]})
     push["fell_rate"] = float((np.asarray(per["episode_length"]) < push_steps).mean())
+    if "correction_free" in per:  # no feedback in these episodes: every step counts as "free"
+        push["correction"] = float(np.asarray(per["correction_free"]).mean())
     print(f"follow evaluation done in {time.time() - t0:.0f} s", flush=True)
     return {"follow": follow, "random_push": push}
 

@@ -440,3 +440,26 @@ def test_classifier_report_with_and_without_a_seen_set(tmp_path, run):
     # a run without the per-length LSTMs says so instead of "separate models (0 updates each)"
     swept = json.loads((src / "results.json").read_text())["config"]["train"]["sweep_updates"] > 0
     assert ("Separate models (" in md) == swept and ("No LSTM per length" in md) == (not swept)
+
+
+def test_summarize_follow_shows_the_correction_rows_only_where_recorded(tmp_path):
+    """A committed follow_eval.json from before the correction was measured gives no correction
+    rows; with the residual's correction_* keys added, the rows appear with its values and "-" for
+    the base policy, which has no base action to be corrected against."""
+    run = EXP / "results" / "residual_cpu_walking_w16_cap3_vel_scale01"
+    out = tmp_path / "old.md"
+    r = _script("summarize_follow.py", run, "--command", "c", "--machine", "m", "--out", out, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "correction" not in out.read_text()
+    res = json.loads((run / "follow_eval.json").read_text())
+    res["residual"]["follow"].update(correction_feedback=0.0123, correction_free=0.0045)
+    res["residual"]["random_push"]["correction"] = 0.0067
+    new = tmp_path / "new"
+    new.mkdir()
+    (new / "follow_eval.json").write_text(json.dumps(res))
+    r = _script("summarize_follow.py", new, "--command", "c", "--machine", "m", timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = {row[0]: row[1:] for row in _rows((new / "follow_summary.md").read_text())}
+    during = [k for k in rows if k.startswith("mean correction") and "during feedback" in k]
+    assert len(during) == 1 and rows[during[0]] == ["-", "0.012"]
+    assert [v for k, v in rows.items() if "under random pushes (deterministic)" in k] == [["-", "0.007"]]

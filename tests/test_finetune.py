@@ -256,6 +256,11 @@ def test_residual_reads_a_sensor_window(base_policy):
     assert carry[1].shape == (2, K, F)
     out = jax.device_get(follow_eval.make_follow_eval(env, ctrl, 2, 12)(jax.random.PRNGKey(1)))
     assert np.all(np.isfinite(out["episode_return"]))
+    assert np.all(np.asarray(out["correction_free"]) >= 0.0)
+    # the base alone through the same controller: its action is its base_action, no correction
+    off = jax.device_get(follow_eval.make_follow_eval(env, trainer.controller(ts, env, use_residual=False), 2, 12)(
+        jax.random.PRNGKey(1)))
+    np.testing.assert_array_equal(off["correction_free"], 0.0)
     # a window longer than the classifier's is refused, naming the setting
     assert "obs_window" in dataclasses.replace(cfg, obs_window=cfg.classifier_window + 1).validate()
     with pytest.raises(GuidedogInputError, match="obs_window"):
@@ -281,6 +286,34 @@ def test_follow_evaluation_measures_force_and_direction(base_policy):
     cause, early = np.asarray(per["fall_cause"]), np.asarray(per["episode_length"]) < 60
     assert np.all(cause[early] >= 0) and np.all(cause[~early] == -1)
     assert sum(s["fall_causes"].values()) == int(early.sum())
+
+
+def test_follow_evaluation_measures_the_deterministic_correction(base_policy):
+    """A controller that adds a known offset to its base action: the evaluation's correction is
+    that offset, during the feedback and before it; a controller with no base action records none."""
+    from mjx_guidedog import follow_eval, policy
+    from mjx_guidedog.controllers import PolicyController
+    from mjx_guidedog.env import GuideDogEnv
+
+    class Offset(PolicyController):
+        def base_action(self, carry, state):
+            return super().act(carry, state, None)
+
+        def act(self, carry, state, key):
+            return self.base_action(carry, state) + jnp.where(jnp.arange(12) < 6, 0.05, -0.05)
+
+    cfg = follow_eval.follow_env_config(EnvConfig(), steps=60)  # the feedback from 0.1 s: before the random policy falls
+    env = GuideDogEnv(dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_off_s=(0.1, 0.1))), num_envs=4)
+    pol = policy.load(base_policy)
+    per = jax.device_get(follow_eval.make_follow_eval(env, Offset(env, pol), 4, 60)(jax.random.PRNGKey(0)))
+    have = np.asarray(per["feedback_steps"]) > 0
+    assert have.any()
+    np.testing.assert_allclose(np.asarray(per["correction_feedback"])[have], 0.05, rtol=1e-5)
+    np.testing.assert_allclose(per["correction_free"], 0.05, rtol=1e-5)
+    s = follow_eval.follow_summary(per, 60)
+    assert abs(s["correction_feedback"] - 0.05) < 1e-6 and abs(s["correction_free"] - 0.05) < 1e-6
+    plain = jax.device_get(follow_eval.make_follow_eval(env, PolicyController(env, pol), 4, 60)(jax.random.PRNGKey(0)))
+    assert "correction_feedback" not in plain and "correction_feedback" not in follow_eval.follow_summary(plain, 60)
 
 
 def test_follow_fall_rate_counts_against_the_time_limit():
