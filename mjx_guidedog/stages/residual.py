@@ -68,8 +68,8 @@ class ResidualConfig:
     # Residual RL keeps corrections small this way; at a low force cap the follow terms give
     # little, and unpenalised corrections grew and cost the walk (experiments/results/STAGE3_LOG.md).
     # The reference command entries are not charged. The env's episode_return leaves it out.
-    # It charges the exploration noise too, which SAC's temperature keeps up: at 0.5 it did not
-    # shrink the corrections in a 500 k-step CPU run, where residual_scale 0.1 did (STAGE3_LOG).
+    # At 0.5 it did not shrink the deterministic corrections in a 500 k-step CPU run (0.152 during
+    # feedback vs 0.147 without it, follow_eval), where residual_scale 0.1 did (STAGE3_LOG).
     correction_weight: float = 0.0
     gate_by_classifier: bool = True
     classifier_window: int = 32  # control steps (a fresh classifier; a loaded one keeps its own)
