@@ -443,19 +443,22 @@ def test_classifier_report_with_and_without_a_seen_set(tmp_path, run):
 
 
 def test_summarize_follow_shows_the_correction_rows_only_where_recorded(tmp_path):
-    """A committed follow_eval.json from before the correction was measured gives no correction
-    rows; with the residual's correction_* keys added, the rows appear with its values and "-" for
-    the base policy, which has no base action to be corrected against."""
-    run = EXP / "results" / "residual_cpu_walking_w16_cap3_vel_scale01"
-    out = tmp_path / "old.md"
-    r = _script("summarize_follow.py", run, "--command", "c", "--machine", "m", "--out", out, timeout=120)
+    """A follow_eval.json from before the correction was measured (a committed one with the
+    correction_* keys taken out) gives no correction rows; with them, the rows appear with the
+    residual's values and "-" for the base policy, which has no base action to be corrected against."""
+    res = json.loads((EXP / "results" / "residual_cpu_walking_w16_cap3_vel_scale01" / "follow_eval.json").read_text())
+    for ctrl in (v for v in res.values() if isinstance(v, dict)):
+        for group, key in (("follow", "correction_feedback"), ("follow", "correction_free"), ("random_push", "correction")):
+            ctrl[group].pop(key, None)
+    old, new = tmp_path / "old", tmp_path / "new"
+    old.mkdir()
+    new.mkdir()
+    (old / "follow_eval.json").write_text(json.dumps(res))
+    r = _script("summarize_follow.py", old, "--command", "c", "--machine", "m", timeout=120)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "correction" not in out.read_text()
-    res = json.loads((run / "follow_eval.json").read_text())
+    assert "correction" not in (old / "follow_summary.md").read_text()
     res["residual"]["follow"].update(correction_feedback=0.0123, correction_free=0.0045)
     res["residual"]["random_push"]["correction"] = 0.0067
-    new = tmp_path / "new"
-    new.mkdir()
     (new / "follow_eval.json").write_text(json.dumps(res))
     r = _script("summarize_follow.py", new, "--command", "c", "--machine", "m", timeout=120)
     assert r.returncode == 0, r.stderr[-3000:]
