@@ -79,6 +79,13 @@ def compose(a_base, delta, prob, scale: float, gate: bool):
     return a
 
 
+def correction_size(a, a_base):
+    """mean over the 12 joints of |a - a_base| (normalised action units; command entries excluded):
+    the size of the applied correction, logged in training (residual_size) and measured by
+    follow_eval for the deterministic policy."""
+    return jnp.mean(jnp.abs(a[..., :12] - a_base), -1)
+
+
 def correction_cost(a, a_base, scale: float):
     """mean over the 12 joints of ((a - a_base) / scale)^2: the applied correction against its
     largest size, in [0, 1] (after the gate and the clip to [-1, 1]; command entries excluded)."""

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import quat as Q
+from .controllers import correction_size
 from .env import EnvConfig, GuideDogEnv
 from .env.perturbations import TWIST_LEFT, TWIST_RIGHT
 from .evaluation import eval_env_config, summarize
@@ -68,7 +69,7 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
             fb = state.info["env"].perturb.feedback
             active = fb.interval.active & acc["alive"]
             a = controller.act(carry, state, k)
-            corr = jnp.mean(jnp.abs(a[..., :12] - controller.base_action(carry, state)), -1) if measure else z
+            corr = correction_size(a, controller.base_action(carry, state)) if measure else z
             nxt = jax.vmap(env.step)(state, a)
             carry, nxt = controller.observe(carry, nxt)
             # along-command motion, from the state the step ends in (before any auto-reset: the
@@ -85,6 +86,7 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
             ok = active & (nxt.done == 0)  # the auto-reset state is another episode's
             f = ok.astype(jnp.float32)
             alive = acc["alive"]
+            off = alive & ~fb.interval.active  # up, no feedback acting: the correction's "free" steps
             flags = jnp.stack([nxt.metrics[f"fail/{c}"] > 0 for c in FALL_CAUSES], -1)
             failed = alive & jnp.any(flags, -1)  # a time-limit ending sets no fail/* flag
             new = dict(
@@ -93,8 +95,7 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
                 intent=jnp.where(ok, fb.intent, acc["intent"]),
                 length=acc["length"] + alive, ret=acc["ret"] + alive * nxt.reward,
                 alive=alive & (nxt.done == 0),
-                corr_on=acc["corr_on"] + f * corr, corr_off=acc["corr_off"] + (alive & ~fb.interval.active) * corr,
-                n_off=acc["n_off"] + (alive & ~fb.interval.active),
+                corr_on=acc["corr_on"] + f * corr, corr_off=acc["corr_off"] + off * corr, n_off=acc["n_off"] + off,
             )
             return (nxt, carry, new), None
 

@@ -48,7 +48,7 @@ from ..agents import normalizer as nz
 from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
 from ..controllers import (ClassifierHook, PolicyController, ResidualController, compose, correction_cost,
-                           push_window, residual_observation)
+                           correction_size, push_window, residual_observation)
 from ..env import FINETUNE_PERTURB, BatchedEnv, EnvConfig, EpisodeConfig, GuideDogEnv, RandomizationConfig, RewardConfig
 from ..env.guidedog import BASE_OBS_DIM, COMMAND_DIM
 from ..errors import GuidedogInputError
@@ -279,7 +279,7 @@ class ResidualTrainer(MeshParallel):
             m = {"reward": reward, "correction_cost": cost, "done": nxt.done, "fell": nxt.metrics["fell"],
                  "ep_return_sum": nxt.metrics["episode_return"], "ep_length_sum": nxt.metrics["episode_length"],
                  "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"],
-                 "handle_force": nxt.metrics["handle_force"], "residual": jnp.mean(jnp.abs(a[..., :12] - a_base), -1),
+                 "handle_force": nxt.metrics["handle_force"], "residual": correction_size(a, a_base),
                  "ref_rate": nxt.info["env"].ref_rate, "ref_yaw_rate": jnp.abs(nxt.info["env"].ref_yaw_rate),
                  "p_human_sum": p_next * lab, "p_other_sum": p_next * (1 - lab), "human_steps": lab}
             return (nxt, cls_carry, fring, lring, age), (tr, m)
