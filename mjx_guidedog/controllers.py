@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from . import quat as Q
 from .agents import classifier as clf
+from .agents import intent as intent_lib
 from .agents import networks as nets
 from .agents import normalizer as nz
 
@@ -48,15 +49,18 @@ def handle_force_heading(state):
     return Q.rotate_xy(-Q.yaw(state.pipeline_state.qpos[..., 3:7]), state.info["env"].handle_force[..., :2])
 
 
-def residual_observation(base_actor, base_norm, obs, prob, window=None):
+def residual_observation(base_actor, base_norm, obs, prob, window=None, intent_params=None):
     """[base action (12), base features (H), P(human) (1)] for raw base observations, and with
     `window` (..., K, F) the last K control steps of the classifier's sensor features flattened
     after them (the residual stage's obs_window: which way the person pulls is in the recent
-    torques and joint velocities more than in the base's features; experiments/intent_probe.py)."""
+    torques and joint velocities more than in the base's features; experiments/intent_probe.py),
+    and with `intent_params` the intent decoder's 5 probabilities of that window after it."""
     a_base, feat = base_forward(base_actor, nz.normalize(base_norm, obs[..., : base_norm.mean.shape[-1]]))
     parts = [a_base, feat, prob[..., None]]
     if window is not None:
         parts.append(window.reshape(window.shape[:-2] + (-1,)))
+        if intent_params is not None:
+            parts.append(intent_lib.probs(intent_params, window))
     return jnp.concatenate(parts, -1), a_base
 
 
@@ -133,16 +137,18 @@ class PolicyController:
 class ResidualController:
     """base policy (frozen) + residual actor (deterministic tanh(mean)) + classifier. With
     obs_window K > 0 the residual also reads the last K steps of the classifier's features, kept
-    in the carry: (classifier carry, (E, K, F) ring)."""
+    in the carry: (classifier carry, (E, K, F) ring), and with intent_params (the residual stage's
+    intent decoder) the decoder's probabilities of that ring."""
 
     def __init__(self, env, base_actor, base_norm, residual_actor_net, residual_params, residual_norm,
                  classifier: ClassifierHook, scale: float, gate: bool = True, use_residual: bool = True,
-                 obs_window: int = 0):
+                 obs_window: int = 0, intent_params=None):
         self.env = env
         self.base_actor, self.base_norm = base_actor, base_norm
         self.net, self.params, self.norm = residual_actor_net, residual_params, residual_norm
         self.classifier, self.scale, self.gate, self.use_residual = classifier, scale, gate, use_residual
         self.obs_window = int(obs_window)
+        self.intent_params = intent_params
 
     def init(self, num_envs):
         ring = None
@@ -160,7 +166,8 @@ class ResidualController:
 
     def act(self, carry, state, key):
         prob = state.info["env"].classifier
-        res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob, carry[1])
+        res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob, carry[1],
+                                               self.intent_params)
         if not self.use_residual:
             return a_base
         delta = nets.deterministic_action(self.net, self.params, nz.normalize(self.norm, res_obs))

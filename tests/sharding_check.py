@@ -116,12 +116,13 @@ def residual_checks(out):
                               for x in leaves for s in x.addressable_shards)
     # classifier update: psum-weighted loss over the devices' draws == one device's
     win = t1.windows
-    same = residual.Windows(x=jnp.broadcast_to(win.x[:1], win.x.shape), label=jnp.ones_like(win.label),
-                            weight=jnp.ones_like(win.weight), ptr=win.ptr)
+    same = win.replace(x=jnp.broadcast_to(win.x[:1], win.x.shape), label=jnp.ones_like(win.label),
+                       weight=jnp.ones_like(win.weight))
     k = jax.random.PRNGKey(7)
     c1, cm1 = jax.jit(lambda c, w: residual.classifier_updates(c, w, k, 2, 16))(t1.cls, same)
     f = jax.jit(jax.shard_map(lambda c, w: residual.classifier_updates(c, w, k, 2, 4, "d"), mesh=four.mesh,
-                              in_specs=(P(), residual.Windows(x=P("d"), label=P("d"), weight=P("d"), ptr=P())),
+                              in_specs=(P(), residual.Windows(x=P("d"), label=P("d"), weight=P("d"), intent=P("d"),
+                                                              intent_weight=P("d"), ptr=P())),
                               out_specs=(P(), P()), check_vma=False))
     c4, cm4 = f(t1.cls, same)
     out["res_cls_loss"] = abs(float(cm1["classifier_loss"]) - float(cm4["classifier_loss"]))

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -265,6 +266,76 @@ def test_residual_reads_a_sensor_window(base_policy):
     assert "obs_window" in dataclasses.replace(cfg, obs_window=cfg.classifier_window + 1).validate()
     with pytest.raises(GuidedogInputError, match="obs_window"):
         residual.check_obs_window(dataclasses.replace(cfg, obs_window=9), 8)
+
+
+def test_residual_reads_the_intent_decoder(base_policy, tmp_path):
+    """intent_hidden: the residual's observation ends with the intent decoder's 5 probabilities of
+    its sensor window; the decoder moves in the same jitted step, learns from labelled windows of
+    the rollouts, and is saved with the residual and read back by load_run for evaluation."""
+    from mjx_guidedog.agents import intent as intent_lib
+    from mjx_guidedog.stages import pretrained, residual
+
+    K, H = 4, 16
+    cfg = dataclasses.replace(residual.PRESETS["smoke"], init=str(base_policy), obs_window=K, intent_hidden=H)
+    assert "intent_hidden" in dataclasses.replace(cfg, obs_window=0).validate()
+    trainer = residual.ResidualTrainer(cfg, pretrained.load(base_policy), None)
+    F = trainer.feat_dim
+    assert trainer.res_obs_dim == 12 + 32 + 1 + K * F + 5
+    ts = trainer.init(jax.random.PRNGKey(0))
+    ts, _ = trainer.collect_random(ts)
+    n = trainer.loop.steps_per_iter * trainer.loop.num_envs
+    obs = np.asarray(ts.buffer.data.obs[:n])
+    win = obs[:, -5 - K * F:-5].reshape(n, K, F)
+    np.testing.assert_allclose(obs[:, -5:], intent_lib.probs(ts.intent.params, win), atol=1e-5)
+    np.testing.assert_allclose(obs[:, -5:].sum(-1), 1.0, atol=1e-5)
+    labels = np.asarray(ts.windows.intent)
+    assert labels.min() >= 0 and labels.max() < 5
+    before = jax.tree_util.tree_map(np.asarray, ts.intent.params)
+    ts2, metrics = trainer.iterate(ts)
+    assert int(ts2.intent.step) == cfg.classifier_updates_per_iter
+    assert _changed(before["mlp"], ts2.intent.params["mlp"])
+    np.testing.assert_array_equal(before["norm"]["mean"], np.asarray(ts2.intent.params["norm"]["mean"]))
+    assert np.isfinite(float(metrics["intent_loss"])) and 0.0 <= float(metrics["intent_accuracy"]) <= 1.0
+    # saved with the residual, read back into the evaluation controller
+    trainer.save_final(ts2, tmp_path, {})
+    (tmp_path / "config.json").write_text(json.dumps(config_lib.to_dict(cfg)))
+    from mjx_guidedog.agents import classifier as clf
+
+    clf.save_classifier(tmp_path / "classifier.msgpack", ts2.cls.params, {"window": trainer.window,
+                                                                           "features": list(trainer.features)})
+    _, make = residual.load_run(tmp_path, trainer)
+    ctrl = make(trainer.env)
+    for a, b in zip(jax.tree_util.tree_leaves(ctrl.intent_params), jax.tree_util.tree_leaves(ts2.intent.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_intent_decoder_learns_which_way_from_a_window():
+    """The decoder's updates (the residual stage's intent_updates) fit windows whose class shows in
+    one feature over the window, and the labels follow the feedback state: 0 without feedback,
+    1 + the intent with it."""
+    from mjx_guidedog.agents import intent as intent_lib
+    from mjx_guidedog.env import perturbations
+    from mjx_guidedog.stages import residual
+
+    C, T, F, K = 512, 6, 7, 4
+    y = jax.random.randint(jax.random.PRNGKey(0), (C,), 0, 5)
+    x = jax.random.normal(jax.random.PRNGKey(1), (C, T, F)) + 3.0 * jax.nn.one_hot(y, F)[:, None, :]
+    x = x.at[:, : T - K].set(0.0)  # only the newest K steps carry the class
+    win = residual.Windows(x=x, label=jnp.zeros(C), weight=jnp.zeros(C), intent=y.astype(jnp.int32),
+                           intent_weight=jnp.ones(C), ptr=jnp.zeros((), jnp.int32))
+    ts = intent_lib.init(jax.random.PRNGKey(2), K, F, 32, np.zeros(F), np.ones(F), lr=3e-3)
+    step = jax.jit(lambda t, k: residual.intent_updates(t, win, k, 20, 64, K))
+    _, m0 = step(ts, jax.random.PRNGKey(3))
+    for i in range(10):
+        ts, m = step(ts, jax.random.PRNGKey(4 + i))
+    assert float(m["intent_accuracy"]) > 0.9 > float(m0["intent_accuracy"])
+    assert float(m["intent_accuracy_feedback"]) > 0.9
+    # labels from the feedback state (only its interval's `active` and its `intent` are read)
+    ps = SimpleNamespace(feedback=SimpleNamespace(interval=SimpleNamespace(active=jnp.array([False, True, True])),
+                                                  intent=jnp.array([perturbations.TWIST_RIGHT, perturbations.PULL_BACK,
+                                                                    perturbations.TWIST_RIGHT])))
+    np.testing.assert_array_equal(intent_lib.intent_class(ps), [0, 1, 4])
+    assert intent_lib.CLASSES[1 + perturbations.TWIST_RIGHT] == "twist_right"
 
 
 def test_follow_evaluation_measures_force_and_direction(base_policy):

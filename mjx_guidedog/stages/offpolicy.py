@@ -416,7 +416,7 @@ def resolve_devices(n: int) -> int:
 
 
 CURVE_KEYS = ("eval_return", "eval_length", "train_episode_return", "train_episode_length", "reward",
-              "critic_loss", "q_mean", "alpha")
+              "critic_loss", "q_mean", "alpha", "classifier_accuracy", "intent_accuracy_feedback")  # (absent keys: no panel)
 
 
 def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,

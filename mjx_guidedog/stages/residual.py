@@ -44,6 +44,7 @@ from .. import checkpoint as ckpt
 from .. import config as config_lib
 from .. import distributed, follow_eval
 from ..agents import classifier as clf
+from ..agents import intent as intent_lib
 from ..agents import normalizer as nz
 from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
@@ -86,6 +87,12 @@ class ResidualConfig:
     # (experiments/intent_probe.py: a probe names the intent in 90% of the feedback steps from a
     # 16-step window, 78% from [a_base, f]). At most the classifier's window.
     obs_window: int = 0
+    # hidden units of an intent decoder (agents/intent.py) trained beside the classifier in the
+    # same jitted step (its lr, updates per iteration and batch) on the same obs_window steps; its
+    # 5 probabilities (none, pull back, push forward, twist left, twist right) go after the
+    # window in the residual's input. 0 = none. The raw window alone taught one correction for
+    # every intent (STAGE3_LOG, follow-velocity weight 2.0).
+    intent_hidden: int = 0
     env: EnvConfig = EnvConfig()
     redq: REDQConfig = REDQConfig()
     train: LoopConfig = LoopConfig()
@@ -103,6 +110,8 @@ class ResidualConfig:
             return "label_steps must be in [1, classifier_window]"
         if self.obs_window < 0:
             return "obs_window must be >= 0"
+        if self.intent_hidden < 0 or (self.intent_hidden and not self.obs_window):
+            return "intent_hidden must be >= 0, and > 0 only with obs_window > 0 (the steps it reads)"
         if not self.residual_scale > 0:
             return "residual_scale must be > 0"
         if self.correction_weight < 0:
@@ -148,6 +157,8 @@ class Windows:
     x: jax.Array  # (C, T, F) raw classifier features
     label: jax.Array  # (C,) float 0/1
     weight: jax.Array  # (C,) 1 = a usable window
+    intent: jax.Array  # (C,) int32 intent class at the window's last step (intent.intent_class)
+    intent_weight: jax.Array  # (C,) 1 = its newest obs_window steps all belong to one episode
     ptr: jax.Array  # () int32
 
 
@@ -156,6 +167,7 @@ class ResidualState:
     agent: REDQState  # the residual actor and its critics
     norm: nz.NormState  # running normaliser of the residual observation
     cls: clf.TrainState  # the classifier, trained in the same step
+    intent: clf.TrainState | None  # the intent decoder (intent_hidden > 0), trained in the same step
     env: object
     buffer: replay.Buffer
     windows: Windows
@@ -193,7 +205,8 @@ class ResidualTrainer(MeshParallel):
         self.feat_dim = clf.features_width(self.features)
         check_obs_window(cfg, self.window)
         base_feat = pretrained.hidden_widths(pre.actor)[-1]  # the base's feature vector: its last hidden layer
-        self.res_obs_dim = 12 + base_feat + 1 + cfg.obs_window * self.feat_dim
+        self.res_obs_dim = (12 + base_feat + 1 + cfg.obs_window * self.feat_dim
+                            + (intent_lib.NUM_CLASSES if cfg.intent_hidden else 0))
         # env.episode.reference_command: the residual also commands the base's reference (clip
         # rate and yaw rate, 2 more action entries gated like the correction), so speed and heading
         # changes can come from a base pre-trained over those ranges instead of a new gait
@@ -209,16 +222,17 @@ class ResidualTrainer(MeshParallel):
         P = jax.sharding.PartitionSpec
         rep = lambda t: jax.tree_util.tree_map(lambda _: P(), t)
         split = lambda t: jax.tree_util.tree_map(lambda _: P("d"), t)
-        return ResidualState(agent=rep(ts.agent), norm=rep(ts.norm), cls=rep(ts.cls), env=split(ts.env),
-                             buffer=replay.Buffer(data=split(ts.buffer.data), ptr=P(), size=P()),
-                             windows=Windows(x=P("d"), label=P("d"), weight=P("d"), ptr=P()),
+        return ResidualState(agent=rep(ts.agent), norm=rep(ts.norm), cls=rep(ts.cls), intent=rep(ts.intent),
+                             env=split(ts.env), buffer=replay.Buffer(data=split(ts.buffer.data), ptr=P(), size=P()),
+                             windows=Windows(x=P("d"), label=P("d"), weight=P("d"), intent=P("d"),
+                                             intent_weight=P("d"), ptr=P()),
                              feat_ring=P("d"), label_ring=P("d"), age=P("d"), cls_carry=split(ts.cls_carry),
                              key=P(), env_steps=P(), updates=P())
 
     # ------------------------------------------------------------------------------ state
     def init(self, key) -> ResidualState:
         l, c = self.loop, self.cfg
-        k_a, k_c, k_e, k_r = jax.random.split(key, 4)
+        k_a, k_c, k_e, k_r, k_i = jax.random.split(key, 5)
         if self.cls_params0 is not None:
             tx = clf.make_optimizer(c.classifier_lr)
             cls = clf.TrainState(step=jnp.asarray(0, jnp.int32), params=self.cls_params0,
@@ -229,11 +243,18 @@ class ResidualTrainer(MeshParallel):
             cls = clf.init(k_c, self.feat_dim, c.classifier_hidden, mean=mean, std=np.full(self.feat_dim, 5.0, np.float32),
                            lr=c.classifier_lr)
         E, T = l.num_envs, self.window
+        intent = None
+        if c.intent_hidden:  # normalised as the classifier normalises its features
+            n = cls.params["norm"]
+            intent = intent_lib.init(k_i, c.obs_window, self.feat_dim, c.intent_hidden, n["mean"], n["std"],
+                                     lr=c.classifier_lr)
+        C = c.window_capacity
         ts = ResidualState(
-            agent=self.agent.init(k_a), norm=nz.init(self.res_obs_dim), cls=cls, env=self.batched.reset(k_e),
+            agent=self.agent.init(k_a), norm=nz.init(self.res_obs_dim), cls=cls, intent=intent,
+            env=self.batched.reset(k_e),
             buffer=replay.init(l.capacity, l.insert_size, self.res_obs_dim, self.act_dim),
-            windows=Windows(x=jnp.zeros((c.window_capacity, T, self.feat_dim)), label=jnp.zeros(c.window_capacity),
-                            weight=jnp.zeros(c.window_capacity), ptr=jnp.zeros((), jnp.int32)),
+            windows=Windows(x=jnp.zeros((C, T, self.feat_dim)), label=jnp.zeros(C), weight=jnp.zeros(C),
+                            intent=jnp.zeros(C, jnp.int32), intent_weight=jnp.zeros(C), ptr=jnp.zeros((), jnp.int32)),
             feat_ring=jnp.zeros((E, T, self.feat_dim)), label_ring=jnp.zeros((E, T)), age=jnp.zeros(E, jnp.int32),
             cls_carry=clf.stream_init(cls.params, window=T, batch_shape=(E,)), key=k_r,
             env_steps=jnp.zeros((), jnp.int32), updates=jnp.zeros((), jnp.int32))
@@ -244,6 +265,7 @@ class ResidualTrainer(MeshParallel):
         env, agent, l, c = self.env, self.agent, self.loop, self.cfg
         key, k_collect, k_update, k_cls = jax.random.split(ts.key, 4)
         cls_params = ts.cls.params
+        intent_params = ts.intent.params if ts.intent is not None else None
         # (shapes below are this device's share: E = its envs, W = its windows)
 
         def env_step(carry, k):
@@ -251,7 +273,7 @@ class ResidualTrainer(MeshParallel):
             prob = state.info["env"].classifier
             K = c.obs_window
             res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob,
-                                                   fring[:, -K:] if K else None)
+                                                   fring[:, -K:] if K else None, intent_params)
             keys = self._env_keys(k)
             if random:
                 delta = self._uniform_actions(keys, self.act_dim)
@@ -267,7 +289,8 @@ class ResidualTrainer(MeshParallel):
             # as in ResidualController.observe); an ended episode's next obs keeps its last window
             new_ring = push_window(fring, clf.step_features(env, nxt, self.features), nxt.done)
             next_win = jnp.where(done[:, None, None], fring[:, -K:], new_ring[:, -K:]) if K else None
-            next_res, _ = residual_observation(self.base_actor, self.base_norm, nxt.info["last_obs"], p_for_next, next_win)
+            next_res, _ = residual_observation(self.base_actor, self.base_norm, nxt.info["last_obs"], p_for_next, next_win,
+                                               intent_params)
             failure = nxt.done * (1.0 - nxt.info["truncation"])
             cost = c.correction_weight * correction_cost(a, a_base, c.residual_scale)
             reward = nxt.reward - cost  # what the residual learns from (the env's episode_return omits the cost)
@@ -281,7 +304,8 @@ class ResidualTrainer(MeshParallel):
                  "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"],
                  "handle_force": nxt.metrics["handle_force"], "residual": correction_size(a, a_base),
                  "ref_rate": nxt.info["env"].ref_rate, "ref_yaw_rate": jnp.abs(nxt.info["env"].ref_yaw_rate),
-                 "p_human_sum": p_next * lab, "p_other_sum": p_next * (1 - lab), "human_steps": lab}
+                 "p_human_sum": p_next * lab, "p_other_sum": p_next * (1 - lab), "human_steps": lab,
+                 "intent_class": intent_lib.intent_class(nxt.info["env"].perturb)}
             return (nxt, cls_carry, fring, lring, age), (tr, m)
 
         carry0 = (ts.env, ts.cls_carry, ts.feat_ring, ts.label_ring, ts.age)
@@ -295,9 +319,10 @@ class ResidualTrainer(MeshParallel):
         human, none = jnp.all(last > 0.5, -1), jnp.all(last < 0.5, -1)
         weight = ((age >= self.window) & (human | none)).astype(jnp.float32)
         W, E = ts.windows.label.shape[0], self.local_envs
-        win = Windows(x=jax.lax.dynamic_update_slice_in_dim(ts.windows.x, fring, ts.windows.ptr, 0),
-                      label=jax.lax.dynamic_update_slice_in_dim(ts.windows.label, human.astype(jnp.float32), ts.windows.ptr, 0),
-                      weight=jax.lax.dynamic_update_slice_in_dim(ts.windows.weight, weight, ts.windows.ptr, 0),
+        put = lambda ring, new: jax.lax.dynamic_update_slice_in_dim(ring, new, ts.windows.ptr, 0)
+        win = Windows(x=put(ts.windows.x, fring), label=put(ts.windows.label, human.astype(jnp.float32)),
+                      weight=put(ts.windows.weight, weight), intent=put(ts.windows.intent, ms["intent_class"][-1]),
+                      intent_weight=put(ts.windows.intent_weight, (age >= max(c.obs_window, 1)).astype(jnp.float32)),
                       ptr=(ts.windows.ptr + E) % W)
         s = lambda k: self._tot(jnp.sum(ms[k]))  # sums and means over all devices' envs
         mean = lambda x: self._avg(jnp.mean(x))
@@ -311,7 +336,7 @@ class ResidualTrainer(MeshParallel):
                    "p_when_human": s("p_human_sum") / jnp.maximum(s("human_steps"), 1.0),
                    "p_when_not": s("p_other_sum") / jnp.maximum(n_steps - s("human_steps"), 1.0),
                    "window_usable": mean(weight)}
-        agent_state, cls_state, updates = ts.agent, ts.cls, ts.updates
+        agent_state, cls_state, intent_state, updates = ts.agent, ts.cls, ts.intent, ts.updates
         if learn:
             def sample(k):
                 b = replay.sample(buffer, self._device_key(k), self.local_batch)  # this device's slice
@@ -324,19 +349,25 @@ class ResidualTrainer(MeshParallel):
             cls_state, cm = classifier_updates(cls_state, win, k_cls, c.classifier_updates_per_iter, self.local_cls_batch,
                                                self.axis)
             metrics.update(cm)
-        ts = ResidualState(agent=agent_state, norm=norm, cls=cls_state, env=env_state, buffer=buffer, windows=win,
-                           feat_ring=fring, label_ring=lring, age=age, cls_carry=cls_carry, key=key,
+            if intent_state is not None:
+                intent_state, im = intent_updates(intent_state, win, jax.random.fold_in(k_cls, 1),
+                                                  c.classifier_updates_per_iter, self.local_cls_batch, c.obs_window,
+                                                  self.axis)
+                metrics.update(im)
+        ts = ResidualState(agent=agent_state, norm=norm, cls=cls_state, intent=intent_state, env=env_state,
+                           buffer=buffer, windows=win, feat_ring=fring, label_ring=lring, age=age, cls_carry=cls_carry, key=key,
                            env_steps=ts.env_steps + l.insert_size, updates=updates)
         return ts, metrics
 
     # ------------------------------------------------------------------------- evaluation
     def controller(self, ts: ResidualState, env, use_residual: bool = True) -> ResidualController:
         # this process's copy of the (replicated) networks: the evaluation runs on one device
-        cls_params, actor, norm = distributed.local_copy((ts.cls.params, ts.agent.actor, ts.norm))
+        cls_params, actor, norm, intent = distributed.local_copy(
+            (ts.cls.params, ts.agent.actor, ts.norm, ts.intent.params if ts.intent is not None else None))
         hook = ClassifierHook(cls_params, self.window, self.features)
         return ResidualController(env, self.base_actor, self.base_norm, self.agent.actor_net, actor, norm, hook,
                                   self.cfg.residual_scale, self.cfg.gate_by_classifier, use_residual,
-                                  self.cfg.obs_window)
+                                  self.cfg.obs_window, intent)
 
     def evaluate(self, ts: ResidualState, key) -> dict:
         """Imitation evaluation of base + residual under the training perturbation."""
@@ -363,8 +394,16 @@ class ResidualTrainer(MeshParallel):
     def checkpoint_extras(self, ts: ResidualState) -> dict:
         return {"residual_actor": ts.agent.actor, "classifier": ts.cls.params}
 
+    def final_tree(self, ts: ResidualState) -> dict:
+        """What residual.msgpack holds: the actor, its normaliser and (intent_hidden > 0) the intent
+        decoder's parameters."""
+        tree = {"actor": ts.agent.actor, "norm": ts.norm}
+        if ts.intent is not None:
+            tree["intent"] = ts.intent.params
+        return tree
+
     def save_final(self, ts: ResidualState, run_dir: Path, meta: dict) -> None:
-        ckpt.save_tree(run_dir / "residual.msgpack", {"actor": ts.agent.actor, "norm": ts.norm}, meta)
+        ckpt.save_tree(run_dir / "residual.msgpack", self.final_tree(ts), meta)
         clf.save_classifier(run_dir / "classifier.msgpack", ts.cls.params,
                             {"window": self.window, "features": list(self.features), "label_steps": self.cfg.label_steps,
                              "source": "residual stage (trained jointly)"})
@@ -376,28 +415,50 @@ def classifier_updates(cls: clf.TrainState, win: Windows, key, n: int, batch: in
     the loss is the weighted mean over all devices' draws (weights and gradients summed)."""
     import optax
 
-    C = win.label.shape[0]
-    tot = (lambda x: jax.lax.psum(x, axis)) if axis else (lambda x: x)
-
     def loss_fn(params, x, y, w, wsum):
         logits = clf.classifier_logits(params, x)
         l = optax.sigmoid_binary_cross_entropy(logits, y)
         acc = jnp.sum(w * ((logits > 0) == (y > 0.5))) / wsum
         return jnp.sum(w * l) / wsum, acc
 
-    def body(cls, k):
+    cls, loss, acc = supervised_updates(cls, win.x, win.label, win.weight, key, n, batch, loss_fn, axis)
+    return cls, {"classifier_loss": jnp.mean(loss), "classifier_accuracy": jnp.mean(acc)}
+
+
+def intent_updates(ts: clf.TrainState, win: Windows, key, n: int, batch: int, steps: int, axis: str | None = None):
+    """n Adam steps of the intent decoder's cross-entropy on the newest `steps` control steps of
+    uniformly drawn windows (the ones the residual reads), as classifier_updates."""
+    ts, loss, (acc, fb_hit, fb_n) = supervised_updates(ts, win.x, win.intent, win.intent_weight, key, n, batch,
+                                                       intent_lib.loss_fn, axis, last_steps=steps)
+    return ts, {"intent_loss": jnp.mean(loss), "intent_accuracy": jnp.mean(acc),
+                "intent_accuracy_feedback": jnp.sum(fb_hit) / jnp.maximum(jnp.sum(fb_n), 1.0)}
+
+
+def supervised_updates(ts: clf.TrainState, x, y, w, key, n: int, batch: int, loss_fn, axis: str | None = None,
+                       last_steps: int | None = None):
+    """n Adam steps of loss_fn(params, x, y, w, wsum) -> (loss, aux) on `batch` rows of (x, y, w)
+    drawn uniformly per step (x cut to its last `last_steps` steps); returns (ts, losses, aux), one
+    entry per step. With `axis` (inside shard_map) each device draws from its share and wsum, loss,
+    aux and gradients are summed over the devices (the loss: a weighted mean over all draws)."""
+    import optax
+
+    C = y.shape[0]
+    tot = (lambda t: jax.tree_util.tree_map(lambda v: jax.lax.psum(v, axis), t)) if axis else (lambda t: t)
+
+    def body(ts, k):
         if axis:
             k = jax.random.fold_in(k, jax.lax.axis_index(axis))
         idx = jax.random.randint(k, (batch,), 0, C)
-        w = win.weight[idx]
-        wsum = jnp.maximum(tot(jnp.sum(w)), 1.0)
-        (loss, acc), g = jax.value_and_grad(loss_fn, has_aux=True)(cls.params, win.x[idx], win.label[idx], w, wsum)
-        loss, acc, g = tot(loss), tot(acc), tot(g)  # this device's part of the global weighted mean
-        upd, opt = cls.tx.update(g, cls.opt_state, cls.params)
-        return cls.replace(step=cls.step + 1, params=optax.apply_updates(cls.params, upd), opt_state=opt), (loss, acc)
+        xb = x[idx] if last_steps is None else x[idx][:, -last_steps:]
+        wb = w[idx]
+        wsum = jnp.maximum(tot(jnp.sum(wb)), 1.0)
+        (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(ts.params, xb, y[idx], wb, wsum)
+        loss, aux, g = tot((loss, aux, g))  # this device's part of the global weighted mean
+        upd, opt = ts.tx.update(g, ts.opt_state, ts.params)
+        return ts.replace(step=ts.step + 1, params=optax.apply_updates(ts.params, upd), opt_state=opt), (loss, aux)
 
-    cls, (loss, acc) = jax.lax.scan(body, cls, jax.random.split(key, n))
-    return cls, {"classifier_loss": jnp.mean(loss), "classifier_accuracy": jnp.mean(acc)}
+    ts, (loss, aux) = jax.lax.scan(body, ts, jax.random.split(key, n))
+    return ts, loss, aux
 
 
 def default_preset() -> str:
@@ -450,14 +511,18 @@ def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None):
     cls_init = clf.load_classifier(run_dir / "classifier.msgpack")
     if trainer is None:
         trainer = ResidualTrainer(cfg, pretrained.load(cfg.init), cls_init)
-    template = {"actor": trainer.agent.init(jax.random.PRNGKey(0)).actor, "norm": nz.init(trainer.res_obs_dim)}
+    k = jax.random.PRNGKey(0)
+    template = {"actor": trainer.agent.init(k).actor, "norm": nz.init(trainer.res_obs_dim)}
+    if cfg.intent_hidden:
+        template["intent"] = intent_lib.init_params(k, cfg.obs_window, trainer.feat_dim, cfg.intent_hidden,
+                                                    np.zeros(trainer.feat_dim), np.ones(trainer.feat_dim))
     tree, _ = ckpt.load_tree(run_dir / "residual.msgpack", template)
 
     def make_controller(env):
         hook = ClassifierHook(cls_init[0], trainer.window, trainer.features)
         return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
                                   tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier,
-                                  obs_window=cfg.obs_window)
+                                  obs_window=cfg.obs_window, intent_params=tree.get("intent"))
 
     return cfg, make_controller
 

@@ -1,0 +1,83 @@
+"""Intent decoder: WHICH way the person at the handle pushes or pulls, from the recent sensors.
+
+The LSTM classifier (classifier.py) says THAT a person acts (P(human), PAPER Fig. 5), and the
+residual stage gates its correction by it. Which way the person wants to go must come from the
+residual's own input, and a residual that reads the raw 16-step sensor window did not learn to
+use it: at follow-velocity weight 2.0 it slowed down and turned right for every intent
+(experiments/results/STAGE3_LOG.md), though a supervised probe names the intent in 90% of the
+feedback steps from the same window (experiments/intent_probe.py). So the residual stage can train
+this decoder beside the classifier, in the same jitted step, and hand its 5 probabilities to the
+residual (ResidualConfig.intent_hidden):
+
+    x       the last K control steps of the classifier's sensor features (..., K, F), each feature
+            normalised by a fixed mean / std (the classifier's: settled stance torques, ~5 N m)
+    logits  MLP(one hidden ReLU layer) of x flattened -> 5: none, pull back, push forward,
+            twist left, twist right (perturbations.py's intents, shifted by one)
+
+trained with softmax cross-entropy against the simulator's privileged intent label; the deployed
+robot needs only its sensors. Random pushes are class "none" (the classifier's label 0 too).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from . import classifier as clf
+from . import networks as nets
+
+CLASSES = ("none", "pull_back", "push_forward", "twist_left", "twist_right")
+NUM_CLASSES = len(CLASSES)
+
+
+def _mlp(hidden: int) -> nets.MLP:
+    return nets.MLP((hidden,), NUM_CLASSES)
+
+
+def hidden_size(params) -> int:
+    return int(params["mlp"]["params"]["dense_0"]["kernel"].shape[-1])
+
+
+def init_params(key, window: int, feature_dim: int, hidden: int, mean, std) -> dict:
+    """mean, std: (feature_dim,) the fixed per-feature normalisation (frozen by clf.make_optimizer,
+    which trains every entry but "norm")."""
+    mlp = _mlp(hidden).init(key, jnp.zeros((1, window * feature_dim)))
+    return {"norm": {"mean": jnp.asarray(mean, jnp.float32).reshape(feature_dim),
+                     "std": jnp.maximum(jnp.asarray(std, jnp.float32).reshape(feature_dim), 1e-6)},
+            "mlp": mlp}
+
+
+def init(key, window: int, feature_dim: int, hidden: int, mean, std, lr: float = 1e-3) -> clf.TrainState:
+    params = init_params(key, window, feature_dim, hidden, mean, std)
+    tx = clf.make_optimizer(lr)
+    return clf.TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=tx.init(params), tx=tx)
+
+
+def logits(params, windows: jax.Array) -> jax.Array:
+    """windows (..., K, F) raw sensor features -> (..., 5) intent logits."""
+    n = jax.lax.stop_gradient(params["norm"])
+    x = (windows - n["mean"]) / n["std"]
+    return _mlp(hidden_size(params)).apply(params["mlp"], x.reshape(x.shape[:-2] + (-1,)))
+
+
+def probs(params, windows: jax.Array) -> jax.Array:
+    """(..., 5) P(none), P(pull back), P(push forward), P(twist left), P(twist right)."""
+    return jax.nn.softmax(logits(params, windows), -1)
+
+
+def intent_class(ps) -> jax.Array:
+    """The label: 0 while no feedback force acts, 1 + the feedback intent while one does."""
+    fb = ps.feedback
+    return jnp.where(fb.interval.active, fb.intent + 1, 0).astype(jnp.int32)
+
+
+def loss_fn(params, x, y, w, wsum):
+    """Weighted softmax cross-entropy of windows x (B, K, F) against classes y (B,), weights w
+    (B,), normalised by wsum (the weight over every device's draw); aux: the weighted accuracy
+    and, as a (sum, weight) pair, the accuracy over the feedback windows alone (y > 0)."""
+    lg = logits(params, x)
+    ce = optax.softmax_cross_entropy_with_integer_labels(lg, y)
+    hit = (jnp.argmax(lg, -1) == y).astype(jnp.float32)
+    fb = w * (y > 0)
+    return jnp.sum(w * ce) / wsum, (jnp.sum(w * hit) / wsum, jnp.sum(fb * hit), jnp.sum(fb))
