@@ -24,7 +24,8 @@ ROWS = (("follow", "force", "mean force magnitude at the handle during feedback 
 # follow_eval.json files written since it was measured; "-" for the base policy, which has none)
 OPTIONAL_ROWS = (("follow", "correction_feedback", "mean correction abs(a - a_base) during feedback (deterministic, action units)"),
                  ("follow", "correction_free", "mean correction abs(a - a_base) outside the feedback (deterministic)"),
-                 ("random_push", "correction", "mean correction abs(a - a_base) under random pushes (deterministic)"))
+                 ("random_push", "correction", "mean correction abs(a - a_base) under random pushes (deterministic)"),
+                 ("follow", "intent_decoded", "feedback steps where the residual's intent decoder names the intent"))
 INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")
 
 
@@ -88,6 +89,8 @@ def tables(res: dict, names) -> list[str]:
             n_ep, force, along = f.get(it + "_episodes", 0), f.get(it + "_force"), f.get(it + "_along")
             falls = f.get(it + "_falls")  # absent in follow_eval.json files written before it was recorded
             why = "" if falls is None else "; falls " + (", ".join(f"{c} {k}" for c, k in falls.items() if k) or "0")
+            dec = f.get(it + "_decoded")  # a residual with an intent decoder
+            why += "" if dec is None else f"; decoded {dec:.0%}"
             cells.append(f"{n_ep} ep" if force is None else f"{n_ep} ep; {force:.2f} N; {along:+.3f}{why}")
         lines.append(f"| {it} | " + " | ".join(cells) + " |")
     return lines

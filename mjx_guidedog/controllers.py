@@ -164,6 +164,11 @@ class ResidualController:
         return residual_observation(self.base_actor, self.base_norm, state.obs, state.info["env"].classifier,
                                     carry[1])[1]
 
+    def intent_probs(self, carry, state):
+        """(E, 5) the intent decoder's probabilities of the carried window (intent_params set); the
+        state is unused (an evaluation hook, as base_action)."""
+        return intent_lib.probs(self.intent_params, carry[1])
+
     def act(self, carry, state, key):
         prob = state.info["env"].classifier
         res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob, carry[1],

@@ -17,6 +17,9 @@ for 4 s through the handle spring-damper. Per episode:
                    over the 12 joints of |a - a_base| while the feedback acts / outside it, in
                    normalised action units (the training log's residual_size, but of the
                    deterministic policy, without the exploration noise)
+  intent_decoded   (a residual with an intent decoder) the fraction of the feedback steps in which
+                   the decoder's most probable class is the acting intent: whether the residual's
+                   input names the way, apart from whether its correction goes that way
 Random-push episodes (600 steps, pushes as in training): the imitation return and the fall rate,
 which the follow behaviour must not cost.
 """
@@ -61,8 +64,10 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
         carry = controller.init(episodes)
         z = jnp.zeros(episodes)
         acc0 = dict(alive=jnp.ones(episodes, bool), n=z, force=z, along=z, intent=jnp.zeros(episodes, jnp.int32),
-                    length=z, ret=z, cause=jnp.full(episodes, -1, jnp.int32), corr_on=z, corr_off=z, n_off=z)
+                    length=z, ret=z, cause=jnp.full(episodes, -1, jnp.int32), corr_on=z, corr_off=z, n_off=z,
+                    decoded=z)
         measure = hasattr(controller, "base_action")
+        decoder = getattr(controller, "intent_params", None) is not None
 
         def body(c, k):
             state, carry, acc = c
@@ -70,6 +75,8 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
             active = fb.interval.active & acc["alive"]
             a = controller.act(carry, state, k)
             corr = correction_size(a, controller.base_action(carry, state)) if measure else z
+            # the decoder's class of the window the action was chosen from (class 1 + intent)
+            hit = (jnp.argmax(controller.intent_probs(carry, state), -1) == fb.intent + 1) if decoder else z
             nxt = jax.vmap(env.step)(state, a)
             carry, nxt = controller.observe(carry, nxt)
             # along-command motion, from the state the step ends in (before any auto-reset: the
@@ -96,6 +103,7 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
                 length=acc["length"] + alive, ret=acc["ret"] + alive * nxt.reward,
                 alive=alive & (nxt.done == 0),
                 corr_on=acc["corr_on"] + f * corr, corr_off=acc["corr_off"] + off * corr, n_off=acc["n_off"] + off,
+                decoded=acc["decoded"] + f * hit,
             )
             return (nxt, carry, new), None
 
@@ -106,6 +114,8 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
                    fall_cause=acc["cause"])
         if measure:
             out.update(correction_feedback=acc["corr_on"] / n, correction_free=acc["corr_off"] / jnp.maximum(acc["n_off"], 1.0))
+        if decoder:
+            out.update(intent_decoded=acc["decoded"] / n)
         return out
 
     return jax.jit(run)
@@ -123,11 +133,17 @@ def follow_summary(per: dict, steps: int) -> dict:
     if "correction_feedback" in per:
         out["correction_feedback"] = float(per["correction_feedback"][has].mean()) if has.any() else float("nan")
         out["correction_free"] = float(per["correction_free"].mean())
+    if "intent_decoded" in per:  # per-episode fractions, weighted by the episodes' feedback steps
+        w = per["feedback_steps"]
+        out["intent_decoded"] = float((per["intent_decoded"] * w).sum() / w.sum()) if has.any() else float("nan")
     for i, name in enumerate(INTENT_NAMES):
         m = has & (per["intent"] == i)
         out[f"{name}_along"] = float(per["along_command"][m].mean()) if m.any() else float("nan")
         out[f"{name}_force"] = float(per["force"][m].mean()) if m.any() else float("nan")
         out[f"{name}_episodes"] = int(m.sum())
+        if "intent_decoded" in per:
+            w = per["feedback_steps"] * m
+            out[f"{name}_decoded"] = float((per["intent_decoded"] * w).sum() / w.sum()) if m.any() else float("nan")
         out[f"{name}_falls"] = {c: int((m & (per["fall_cause"] == j)).sum()) for j, c in enumerate(FALL_CAUSES)}
     out["fell_rate"] = float((per["episode_length"] < steps).mean())  # ended before the time limit
     out["fall_causes"] = {c: int((per["fall_cause"] == j).sum()) for j, c in enumerate(FALL_CAUSES)}

@@ -307,6 +307,18 @@ def test_residual_reads_the_intent_decoder(base_policy, tmp_path):
     ctrl = make(trainer.env)
     for a, b in zip(jax.tree_util.tree_leaves(ctrl.intent_params), jax.tree_util.tree_leaves(ts2.intent.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the follow evaluation scores the decoder on the feedback steps (the feedback starts at step 30)
+    from mjx_guidedog import follow_eval
+    from mjx_guidedog.env import GuideDogEnv
+
+    cfg40 = follow_eval.follow_env_config(trainer.env_cfg, 40)  # the feedback from 0.1 s: before a fall
+    env = GuideDogEnv(dataclasses.replace(cfg40, perturb=dataclasses.replace(cfg40.perturb, feedback_off_s=(0.1, 0.1))),
+                      num_envs=3)
+    per = jax.device_get(follow_eval.make_follow_eval(env, make(env), 3, 40)(jax.random.PRNGKey(1)))
+    has = np.asarray(per["feedback_steps"]) > 0
+    assert has.any() and np.all((per["intent_decoded"] >= 0) & (per["intent_decoded"] <= 1))
+    summary = follow_eval.follow_summary(per, 40)
+    assert 0.0 <= summary["intent_decoded"] <= 1.0
 
 
 def test_intent_decoder_learns_which_way_from_a_window():
@@ -385,6 +397,27 @@ def test_follow_evaluation_measures_the_deterministic_correction(base_policy):
     assert abs(s["correction_feedback"] - 0.05) < 1e-6 and abs(s["correction_free"] - 0.05) < 1e-6
     plain = jax.device_get(follow_eval.make_follow_eval(env, PolicyController(env, pol), 4, 60)(jax.random.PRNGKey(0)))
     assert "correction_feedback" not in plain and "correction_feedback" not in follow_eval.follow_summary(plain, 60)
+
+    class Decoder(PolicyController):  # names pull back / push forward right, the twists as "none"
+        intent_params = {}
+
+        def intent_probs(self, carry, state):
+            fb = state.info["env"].perturb.feedback
+            return jax.nn.one_hot(jnp.where(fb.intent < 2, fb.intent + 1, 0), 5)
+
+    env = GuideDogEnv(dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_off_s=(0.1, 0.1))), num_envs=8)
+    per = jax.device_get(follow_eval.make_follow_eval(env, Decoder(env, pol), 8, 60)(jax.random.PRNGKey(0)))
+    have = np.asarray(per["feedback_steps"]) > 0
+    straight = np.asarray(per["intent"]) < 2
+    assert (have & straight).any() and (have & ~straight).any()
+    assert "intent_decoded" not in plain  # a controller without a decoder records none
+    np.testing.assert_array_equal(per["intent_decoded"][have], straight[have].astype(np.float32))
+    s = follow_eval.follow_summary(per, 60)
+    w = np.asarray(per["feedback_steps"])
+    assert abs(s["intent_decoded"] - w[straight].sum() / w.sum()) < 1e-6
+    for i, name in enumerate(follow_eval.INTENT_NAMES):
+        if s[f"{name}_episodes"]:
+            assert s[f"{name}_decoded"] == (1.0 if i < 2 else 0.0)
 
 
 def test_follow_fall_rate_counts_against_the_time_limit():
