@@ -49,19 +49,30 @@ def handle_force_heading(state):
     return Q.rotate_xy(-Q.yaw(state.pipeline_state.qpos[..., 3:7]), state.info["env"].handle_force[..., :2])
 
 
-def residual_observation(base_actor, base_norm, obs, prob, window=None, intent_params=None):
+def residual_observation(base_actor, base_norm, obs, prob, window=None, intent=None):
     """[base action (12), base features (H), P(human) (1)] for raw base observations, and with
     `window` (..., K, F) the last K control steps of the classifier's sensor features flattened
     after them (the residual stage's obs_window: which way the person pulls is in the recent
     torques and joint velocities more than in the base's features; experiments/intent_probe.py),
-    and with `intent_params` the intent decoder's 5 probabilities of that window after it."""
+    and with `intent` (..., 5) the intent input (intent_input) after it."""
     a_base, feat = base_forward(base_actor, nz.normalize(base_norm, obs[..., : base_norm.mean.shape[-1]]))
     parts = [a_base, feat, prob[..., None]]
     if window is not None:
         parts.append(window.reshape(window.shape[:-2] + (-1,)))
-        if intent_params is not None:
-            parts.append(intent_lib.probs(intent_params, window))
+    if intent is not None:
+        parts.append(intent)
     return jnp.concatenate(parts, -1), a_base
+
+
+def intent_input(intent_params, window, state, oracle: bool = False):
+    """The residual's 5 intent inputs: the intent decoder's probabilities of the sensor window, or
+    with `oracle` the one-hot of the simulator's true intent class (intent.intent_class of the
+    state's feedback; a diagnostic no deployed robot has); None without a decoder."""
+    if intent_params is None:
+        return None
+    if oracle:
+        return jax.nn.one_hot(intent_lib.intent_class(state.info["env"].perturb.feedback), intent_lib.NUM_CLASSES)
+    return intent_lib.probs(intent_params, window)
 
 
 def push_window(ring, feat, done):
@@ -138,17 +149,17 @@ class ResidualController:
     """base policy (frozen) + residual actor (deterministic tanh(mean)) + classifier. With
     obs_window K > 0 the residual also reads the last K steps of the classifier's features, kept
     in the carry: (classifier carry, (E, K, F) ring), and with intent_params (the residual stage's
-    intent decoder) the decoder's probabilities of that ring."""
+    intent decoder) the decoder's probabilities of that ring (intent_oracle: the true intent)."""
 
     def __init__(self, env, base_actor, base_norm, residual_actor_net, residual_params, residual_norm,
                  classifier: ClassifierHook, scale: float, gate: bool = True, use_residual: bool = True,
-                 obs_window: int = 0, intent_params=None):
+                 obs_window: int = 0, intent_params=None, intent_oracle: bool = False):
         self.env = env
         self.base_actor, self.base_norm = base_actor, base_norm
         self.net, self.params, self.norm = residual_actor_net, residual_params, residual_norm
         self.classifier, self.scale, self.gate, self.use_residual = classifier, scale, gate, use_residual
         self.obs_window = int(obs_window)
-        self.intent_params = intent_params
+        self.intent_params, self.intent_oracle = intent_params, intent_oracle
 
     def init(self, num_envs):
         ring = None
@@ -165,14 +176,15 @@ class ResidualController:
                                     carry[1])[1]
 
     def intent_probs(self, carry, state):
-        """(E, 5) the intent decoder's probabilities of the carried window (intent_params set); the
+        """(E, 5) the intent decoder's probabilities of the carried window (intent_params set), what
+        follow_eval scores (also under intent_oracle, where the residual reads the true intent); the
         state is unused (an evaluation hook, as base_action)."""
         return intent_lib.probs(self.intent_params, carry[1])
 
     def act(self, carry, state, key):
         prob = state.info["env"].classifier
         res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob, carry[1],
-                                               self.intent_params)
+                                               intent_input(self.intent_params, carry[1], state, self.intent_oracle))
         if not self.use_residual:
             return a_base
         delta = nets.deterministic_action(self.net, self.params, nz.normalize(self.norm, res_obs))

@@ -307,6 +307,14 @@ def test_residual_reads_the_intent_decoder(base_policy, tmp_path):
     ctrl = make(trainer.env)
     for a, b in zip(jax.tree_util.tree_leaves(ctrl.intent_params), jax.tree_util.tree_leaves(ts2.intent.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # intent_oracle: the same slots hold the one-hot of the true class, the decoder still trains
+    ocfg = dataclasses.replace(cfg, intent_oracle=True)
+    assert "intent_oracle" in dataclasses.replace(ocfg, intent_hidden=0).validate()
+    oracle = residual.ResidualTrainer(ocfg, pretrained.load(base_policy), None)
+    ots, _ = oracle.collect_random(oracle.init(jax.random.PRNGKey(0)))
+    onehot = np.asarray(ots.buffer.data.obs[:n, -5:])
+    np.testing.assert_array_equal(onehot.sum(-1), 1.0)
+    assert set(np.unique(onehot).tolist()) <= {0.0, 1.0}
     # the follow evaluation scores the decoder on the feedback steps (the feedback starts at step 30)
     from mjx_guidedog import follow_eval
     from mjx_guidedog.env import GuideDogEnv
@@ -343,10 +351,17 @@ def test_intent_decoder_learns_which_way_from_a_window():
     assert float(m["intent_accuracy"]) > 0.9 > float(m0["intent_accuracy"])
     assert float(m["intent_accuracy_feedback"]) > 0.9
     # labels from the feedback state (only its interval's `active` and its `intent` are read)
-    ps = SimpleNamespace(feedback=SimpleNamespace(interval=SimpleNamespace(active=jnp.array([False, True, True])),
-                                                  intent=jnp.array([perturbations.TWIST_RIGHT, perturbations.PULL_BACK,
-                                                                    perturbations.TWIST_RIGHT])))
-    np.testing.assert_array_equal(intent_lib.intent_class(ps), [0, 1, 4])
+    fb = SimpleNamespace(interval=SimpleNamespace(active=jnp.array([False, True, True])),
+                         intent=jnp.array([perturbations.TWIST_RIGHT, perturbations.PULL_BACK, perturbations.TWIST_RIGHT]))
+    np.testing.assert_array_equal(intent_lib.intent_class(fb), [0, 1, 4])
+    # the residual's intent input: the decoder's probabilities, or (intent_oracle) the true class
+    from mjx_guidedog.controllers import intent_input
+
+    state = SimpleNamespace(info={"env": SimpleNamespace(perturb=SimpleNamespace(feedback=fb))})
+    w3 = x[:3, -K:]
+    np.testing.assert_allclose(intent_input(ts.params, w3, state), intent_lib.probs(ts.params, w3))
+    np.testing.assert_array_equal(intent_input(ts.params, w3, state, oracle=True), np.eye(5)[[0, 1, 4]])
+    assert intent_input(None, w3, state) is None
     assert intent_lib.CLASSES[1 + perturbations.TWIST_RIGHT] == "twist_right"
 
 

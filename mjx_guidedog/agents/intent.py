@@ -66,9 +66,8 @@ def probs(params, windows: jax.Array) -> jax.Array:
     return jax.nn.softmax(logits(params, windows), -1)
 
 
-def intent_class(ps) -> jax.Array:
-    """The label: 0 while no feedback force acts, 1 + the feedback intent while one does."""
-    fb = ps.feedback
+def intent_class(fb) -> jax.Array:
+    """The label from a FeedbackState: 0 while no feedback force acts, 1 + its intent while one does."""
     return jnp.where(fb.interval.active, fb.intent + 1, 0).astype(jnp.int32)
 
 

@@ -49,7 +49,7 @@ from ..agents import normalizer as nz
 from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
 from ..controllers import (ClassifierHook, PolicyController, ResidualController, compose, correction_cost,
-                           correction_size, push_window, residual_observation)
+                           correction_size, intent_input, push_window, residual_observation)
 from ..env import FINETUNE_PERTURB, BatchedEnv, EnvConfig, EpisodeConfig, GuideDogEnv, RandomizationConfig, RewardConfig
 from ..env.guidedog import BASE_OBS_DIM, COMMAND_DIM
 from ..errors import GuidedogInputError
@@ -93,6 +93,10 @@ class ResidualConfig:
     # window in the residual's input. 0 = none. The raw window alone taught one correction for
     # every intent (STAGE3_LOG, follow-velocity weight 2.0).
     intent_hidden: int = 0
+    # diagnostic: the residual's 5 intent inputs are the one-hot of the simulator's true intent
+    # instead of the decoder's probabilities (the decoder still trains and is scored): whether a
+    # residual that KNOWS the way learns to go that way. No deployed robot has this input.
+    intent_oracle: bool = False
     env: EnvConfig = EnvConfig()
     redq: REDQConfig = REDQConfig()
     train: LoopConfig = LoopConfig()
@@ -112,6 +116,8 @@ class ResidualConfig:
             return "obs_window must be >= 0"
         if self.intent_hidden < 0 or (self.intent_hidden and not self.obs_window):
             return "intent_hidden must be >= 0, and > 0 only with obs_window > 0 (the steps it reads)"
+        if self.intent_oracle and not self.intent_hidden:
+            return "intent_oracle replaces the intent decoder's input: set intent_hidden > 0 too"
         if not self.residual_scale > 0:
             return "residual_scale must be > 0"
         if self.correction_weight < 0:
@@ -272,8 +278,9 @@ class ResidualTrainer(MeshParallel):
             state, cls_carry, fring, lring, age = carry
             prob = state.info["env"].classifier
             K = c.obs_window
-            res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob,
-                                                   fring[:, -K:] if K else None, intent_params)
+            win_now = fring[:, -K:] if K else None
+            intent_now = intent_input(intent_params, win_now, state, c.intent_oracle)
+            res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob, win_now, intent_now)
             keys = self._env_keys(k)
             if random:
                 delta = self._uniform_actions(keys, self.act_dim)
@@ -289,8 +296,11 @@ class ResidualTrainer(MeshParallel):
             # as in ResidualController.observe); an ended episode's next obs keeps its last window
             new_ring = push_window(fring, clf.step_features(env, nxt, self.features), nxt.done)
             next_win = jnp.where(done[:, None, None], fring[:, -K:], new_ring[:, -K:]) if K else None
+            intent_next = intent_input(intent_params, next_win, nxt, c.intent_oracle)
+            if intent_next is not None:  # an ended episode's next obs: its last intent input
+                intent_next = jnp.where(done[:, None], intent_now, intent_next)
             next_res, _ = residual_observation(self.base_actor, self.base_norm, nxt.info["last_obs"], p_for_next, next_win,
-                                               intent_params)
+                                               intent_next)
             failure = nxt.done * (1.0 - nxt.info["truncation"])
             cost = c.correction_weight * correction_cost(a, a_base, c.residual_scale)
             reward = nxt.reward - cost  # what the residual learns from (the env's episode_return omits the cost)
@@ -305,7 +315,7 @@ class ResidualTrainer(MeshParallel):
                  "handle_force": nxt.metrics["handle_force"], "residual": correction_size(a, a_base),
                  "ref_rate": nxt.info["env"].ref_rate, "ref_yaw_rate": jnp.abs(nxt.info["env"].ref_yaw_rate),
                  "p_human_sum": p_next * lab, "p_other_sum": p_next * (1 - lab), "human_steps": lab,
-                 "intent_class": intent_lib.intent_class(nxt.info["env"].perturb)}
+                 "intent_class": intent_lib.intent_class(nxt.info["env"].perturb.feedback)}
             return (nxt, cls_carry, fring, lring, age), (tr, m)
 
         carry0 = (ts.env, ts.cls_carry, ts.feat_ring, ts.label_ring, ts.age)
@@ -367,7 +377,7 @@ class ResidualTrainer(MeshParallel):
         hook = ClassifierHook(cls_params, self.window, self.features)
         return ResidualController(env, self.base_actor, self.base_norm, self.agent.actor_net, actor, norm, hook,
                                   self.cfg.residual_scale, self.cfg.gate_by_classifier, use_residual,
-                                  self.cfg.obs_window, intent)
+                                  self.cfg.obs_window, intent, self.cfg.intent_oracle)
 
     def evaluate(self, ts: ResidualState, key) -> dict:
         """Imitation evaluation of base + residual under the training perturbation."""
@@ -522,7 +532,8 @@ def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None):
         hook = ClassifierHook(cls_init[0], trainer.window, trainer.features)
         return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
                                   tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier,
-                                  obs_window=cfg.obs_window, intent_params=tree.get("intent"))
+                                  obs_window=cfg.obs_window, intent_params=tree.get("intent"),
+                                  intent_oracle=cfg.intent_oracle)
 
     return cfg, make_controller
 
