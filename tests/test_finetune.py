@@ -270,8 +270,9 @@ def test_residual_reads_a_sensor_window(base_policy):
 
 def test_residual_reads_the_intent_decoder(base_policy, tmp_path):
     """intent_hidden: the residual's observation ends with the intent decoder's 5 probabilities of
-    its sensor window; the decoder moves in the same jitted step, learns from labelled windows of
-    the rollouts, and is saved with the residual and read back by load_run for evaluation."""
+    its sensor window; the decoder moves in the same jitted step on the rollouts' windows (labels
+    in range), is saved with the residual and read back by load_run; intent_oracle puts a one-hot
+    in those slots; the follow evaluation scores the decoder."""
     from mjx_guidedog.agents import intent as intent_lib
     from mjx_guidedog.stages import pretrained, residual
 
