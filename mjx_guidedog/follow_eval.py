@@ -133,17 +133,18 @@ def follow_summary(per: dict, steps: int) -> dict:
     if "correction_feedback" in per:
         out["correction_feedback"] = float(per["correction_feedback"][has].mean()) if has.any() else float("nan")
         out["correction_free"] = float(per["correction_free"].mean())
-    if "intent_decoded" in per:  # per-episode fractions, weighted by the episodes' feedback steps
-        w = per["feedback_steps"]
-        out["intent_decoded"] = float((per["intent_decoded"] * w).sum() / w.sum()) if has.any() else float("nan")
+    # the decoder's per-episode fractions, weighted by the episodes' feedback steps, over episodes m
+    decoded = lambda m: float((per["intent_decoded"] * per["feedback_steps"] * m).sum()
+                              / (per["feedback_steps"] * m).sum()) if m.any() else float("nan")
+    if "intent_decoded" in per:
+        out["intent_decoded"] = decoded(has)
     for i, name in enumerate(INTENT_NAMES):
         m = has & (per["intent"] == i)
         out[f"{name}_along"] = float(per["along_command"][m].mean()) if m.any() else float("nan")
         out[f"{name}_force"] = float(per["force"][m].mean()) if m.any() else float("nan")
         out[f"{name}_episodes"] = int(m.sum())
         if "intent_decoded" in per:
-            w = per["feedback_steps"] * m
-            out[f"{name}_decoded"] = float((per["intent_decoded"] * w).sum() / w.sum()) if m.any() else float("nan")
+            out[f"{name}_decoded"] = decoded(m)
         out[f"{name}_falls"] = {c: int((m & (per["fall_cause"] == j)).sum()) for j, c in enumerate(FALL_CAUSES)}
     out["fell_rate"] = float((per["episode_length"] < steps).mean())  # ended before the time limit
     out["fall_causes"] = {c: int((per["fall_cause"] == j).sum()) for j, c in enumerate(FALL_CAUSES)}

@@ -168,8 +168,13 @@ def make_optimizer(lr: float = 1e-3, grad_clip: float = 1.0, weight_decay: float
 
 def init(key, feature_dim: int, hidden: int = 64, mean=None, std=None, lr: float = 1e-3,
          grad_clip: float = 1.0, weight_decay: float = 0.0, decay_steps: int = 0) -> TrainState:
-    params = init_params(key, feature_dim, hidden, mean, std)
-    tx = make_optimizer(lr, grad_clip, weight_decay, decay_steps)
+    return train_state(init_params(key, feature_dim, hidden, mean, std),
+                       make_optimizer(lr, grad_clip, weight_decay, decay_steps))
+
+
+def train_state(params, tx: optax.GradientTransformation) -> TrainState:
+    """A fresh TrainState (step 0, tx's initial state) for params: the classifier's, or any
+    {"norm": ..., ...} tree trained with make_optimizer (the residual stage's intent decoder)."""
     return TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=tx.init(params), tx=tx)
 
 

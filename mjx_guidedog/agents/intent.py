@@ -49,15 +49,12 @@ def init_params(key, window: int, feature_dim: int, hidden: int, mean, std) -> d
 
 
 def init(key, window: int, feature_dim: int, hidden: int, mean, std, lr: float = 1e-3) -> clf.TrainState:
-    params = init_params(key, window, feature_dim, hidden, mean, std)
-    tx = clf.make_optimizer(lr)
-    return clf.TrainState(step=jnp.asarray(0, jnp.int32), params=params, opt_state=tx.init(params), tx=tx)
+    return clf.train_state(init_params(key, window, feature_dim, hidden, mean, std), clf.make_optimizer(lr))
 
 
 def logits(params, windows: jax.Array) -> jax.Array:
     """windows (..., K, F) raw sensor features -> (..., 5) intent logits."""
-    n = jax.lax.stop_gradient(params["norm"])
-    x = (windows - n["mean"]) / n["std"]
+    x = clf._normalize(params, windows)  # the same frozen per-feature normalisation as the classifier's
     return _mlp(hidden_size(params)).apply(params["mlp"], x.reshape(x.shape[:-2] + (-1,)))
 
 

@@ -240,9 +240,7 @@ class ResidualTrainer(MeshParallel):
         l, c = self.loop, self.cfg
         k_a, k_c, k_e, k_r, k_i = jax.random.split(key, 5)
         if self.cls_params0 is not None:
-            tx = clf.make_optimizer(c.classifier_lr)
-            cls = clf.TrainState(step=jnp.asarray(0, jnp.int32), params=self.cls_params0,
-                                 opt_state=tx.init(self.cls_params0), tx=tx)
+            cls = clf.train_state(self.cls_params0, clf.make_optimizer(c.classifier_lr))
         else:  # fresh LSTM; features normalised by the settled stance torques and ~5 N m
             mean = np.zeros(self.feat_dim, np.float32)
             mean[:12] = self.env.init_torque
@@ -314,8 +312,7 @@ class ResidualTrainer(MeshParallel):
                  "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"],
                  "handle_force": nxt.metrics["handle_force"], "residual": correction_size(a, a_base),
                  "ref_rate": nxt.info["env"].ref_rate, "ref_yaw_rate": jnp.abs(nxt.info["env"].ref_yaw_rate),
-                 "p_human_sum": p_next * lab, "p_other_sum": p_next * (1 - lab), "human_steps": lab,
-                 "intent_class": intent_lib.intent_class(nxt.info["env"].perturb.feedback)}
+                 "p_human_sum": p_next * lab, "p_other_sum": p_next * (1 - lab), "human_steps": lab}
             return (nxt, cls_carry, fring, lring, age), (tr, m)
 
         carry0 = (ts.env, ts.cls_carry, ts.feat_ring, ts.label_ring, ts.age)
@@ -331,7 +328,7 @@ class ResidualTrainer(MeshParallel):
         W, E = ts.windows.label.shape[0], self.local_envs
         put = lambda ring, new: jax.lax.dynamic_update_slice_in_dim(ring, new, ts.windows.ptr, 0)
         win = Windows(x=put(ts.windows.x, fring), label=put(ts.windows.label, human.astype(jnp.float32)),
-                      weight=put(ts.windows.weight, weight), intent=put(ts.windows.intent, ms["intent_class"][-1]),
+                      weight=put(ts.windows.weight, weight), intent=put(ts.windows.intent, intent_lib.intent_class(env_state.info["env"].perturb.feedback)),
                       intent_weight=put(ts.windows.intent_weight, (age >= max(c.obs_window, 1)).astype(jnp.float32)),
                       ptr=(ts.windows.ptr + E) % W)
         s = lambda k: self._tot(jnp.sum(ms[k]))  # sums and means over all devices' envs
