@@ -297,6 +297,64 @@ def test_command_oracle_tiny(tmp_path):
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
 
+def test_correction_probe_tiny(tmp_path):
+    """The constant correction acts only through its intent's row: on the same final episodes an
+    intent whose searched delta is still zero moves exactly as the base does, one whose delta moved
+    moves differently; deltas stay in [-1, 1]; bad flags are refused before anything is written."""
+    out = tmp_path / "cp"
+    r = _script("correction_probe.py", "--tiny", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((out / "correction_probe.json").read_text())
+    assert len(res["history"]) == 1 and len(res["mean_delta"]) == 4
+    assert res["basis"] == "constant" and all(len(terms) == 1 for terms in res["mean_delta"])
+    rows = [terms[0] for terms in res["mean_delta"]]
+    assert all(len(row) == 12 and all(-1.0 <= v <= 1.0 for v in row) for row in rows)
+    base, const = res["results"]["base"], res["results"]["constant per intent"]
+    names = ("pull_back", "push_forward", "twist_left", "twist_right")
+    checked = 0
+    for name, row in zip(names, rows):
+        if base[f"{name}_episodes"] == 0:
+            continue
+        moved = any(v != 0.0 for v in row)
+        assert (const[f"{name}_along"] != base[f"{name}_along"]) == moved, name
+        checked += 1
+    assert checked > 0
+    md = (out / "correction_probe.md").read_text()
+    assert "Command: `python experiments/correction_probe.py --tiny" in md and _png_ok(out / "correction_probe.png")
+    assert [r_[0] for r_ in _rows(md)[1:4]] == ["base", "constant per intent", "constant, intent-blind"]
+    # the same deltas evaluated again with no force: nothing at the handle, the deltas kept
+    r = _script("correction_probe.py", "--tiny", "--from-json", out / "correction_probe.json", "--final-cap", "0",
+                "--out-dir", tmp_path / "cp0")
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res0 = json.loads((tmp_path / "cp0" / "correction_probe.json").read_text())
+    assert res0["mean_delta"] == res["mean_delta"] and res0["final_cap"] == 0.0
+    assert all(s["force"]["mean"] == 0.0 for s in res0["results"].values())
+    (tmp_path / "junk.json").write_text("{}")
+    for bad in (["--scale", "0"], ["--population", "3"], ["--run", str(tmp_path)], ["--final-cap", "-1"],
+                ["--from-json", str(tmp_path / "junk.json")],
+                ["--from-json", str(out / "correction_probe.json"), "--basis", "phase"]):
+        r = _script("correction_probe.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
+        assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
+
+
+def test_correction_probe_mirror():
+    """mirror() swaps the left and right legs, negates the hip abduction and the phase terms, and
+    is its own inverse."""
+    import numpy as np
+
+    sys.path.insert(0, str(EXP))
+    try:
+        import correction_probe as cp
+    finally:
+        sys.path.remove(str(EXP))
+    c = np.arange(36.0).reshape(3, 12) + 1.0
+    m = cp.mirror(c)
+    np.testing.assert_array_equal(m[0], [-4, 5, 6, -1, 2, 3, -10, 11, 12, -7, 8, 9])  # FR <- FL, ...
+    np.testing.assert_array_equal(m[1, 3:6], [13, -14, -15])  # FL <- FR, sin negated (hip twice)
+    np.testing.assert_array_equal(cp.mirror(m), c)
+    np.testing.assert_array_equal(cp.mirror(c[:1]), m[:1])  # the constant basis alone
+
+
 def test_intent_probe_tiny(tmp_path):
     """One row per candidate input; "none" samples are exactly steps 10-29 of every episode (no
     episode falls before the onset in the tiny run); bad flags are refused before anything is
