@@ -343,7 +343,8 @@ def main(argv=None) -> int:
     final_cap = "the same" if a.final_cap is None else f"feedback force {a.final_cap:g} N"
     searched = (f"{a.iterations} iterations x {a.population} candidates x {a.episodes_per_candidate} episodes"
                 if a.source is None else f"the deltas of `{pt.repo_path(a.from_json)}` (not searched again)")
-    lines = ["# What a constant correction of the residual's size can do (open-loop probe)", "",
+    kind = "constant" if a.basis == "constant" else "stride-phase-locked"
+    lines = [f"# What a {kind} correction of the residual's size can do (open-loop probe)", "",
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Base `{pt.repo_path(Path(init))}`, env of `{pt.repo_path(a.run)}` (feedback force {cap[0]:g}-{cap[1]:g} N, "
              f"the person's arm filter {env_cfg.perturb.feedback_arm_tau_s} s, DR off). Correction: scale "
