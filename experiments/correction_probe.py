@@ -100,6 +100,8 @@ def parse_args(argv=None):
         try:
             src = json.loads(a.from_json.read_text())
             a.basis, a.scale, a.run, a.source = src["basis"], float(src["scale"]), pt.REPO / src["run"], src
+            if src["basis"] not in ("constant", "phase"):
+                raise ValueError(f"unknown basis {src['basis']!r}")
             if np.asarray(src["mean_delta"]).shape != (4, basis_size(a.basis), 12):
                 raise ValueError("mean_delta has the wrong shape")
         except (OSError, ValueError, KeyError, TypeError) as e:
@@ -122,7 +124,7 @@ def parse_args(argv=None):
     return a
 
 
-class ConstantCorrection:
+class OracleCorrection:
     """Base policy + scale * delta[env, intent](phase) while the feedback acts (the oracle gate).
     table (E, 4, B, 12): B = 1 a constant offset, B = 3 the coefficients of [1, sin phi, cos phi]
     with phi the reference clip's phase."""
@@ -153,7 +155,7 @@ class ConstantCorrection:
         return carry, state
 
 
-TERMS = ("1", "sin", "cos")  # the phase basis, in ConstantCorrection's order
+TERMS = ("1", "sin", "cos")  # the phase basis, in OracleCorrection's order
 
 
 def basis_size(basis: str) -> int:
@@ -201,7 +203,7 @@ def search(a, env, pol, log):
 
     @jax.jit
     def run(key, table):
-        return follow_eval.make_follow_eval(env, ConstantCorrection(env, pol, table, a.scale), E, a.steps)(key)
+        return follow_eval.make_follow_eval(env, OracleCorrection(env, pol, table, a.scale), E, a.steps)(key)
 
     rng = np.random.default_rng(a.seed)
     shape = (4, basis_size(a.basis), 12)
@@ -251,9 +253,9 @@ def final_eval(a, env_cfg, pol, mean):
     mirrored[2], mirrored[3] = mirror(mean[3]), mirror(mean[2])  # twist left <- mirror(twist right) and back
     table = lambda m: jnp.broadcast_to(jnp.asarray(m, jnp.float32), (a.episodes,) + mean.shape)
     ctrls = {"base": PolicyController(env, pol),
-             f"{a.basis} per intent": ConstantCorrection(env, pol, table(mean), a.scale),
-             f"{a.basis}, intent-blind": ConstantCorrection(env, pol, table(blind), a.scale),
-             f"{a.basis}, twists mirrored": ConstantCorrection(env, pol, table(mirrored), a.scale)}
+             f"{a.basis} per intent": OracleCorrection(env, pol, table(mean), a.scale),
+             f"{a.basis}, intent-blind": OracleCorrection(env, pol, table(blind), a.scale),
+             f"{a.basis}, twists mirrored": OracleCorrection(env, pol, table(mirrored), a.scale)}
     out = {}
     for label, ctrl in ctrls.items():  # the same episodes (key) for every controller
         per = jax.device_get(follow_eval.make_follow_eval(env, ctrl, a.episodes, a.steps)(jax.random.PRNGKey(a.seed)))
