@@ -279,6 +279,26 @@ def test_reference_speed_tiny(tmp_path):
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
 
+def test_mirror_probe_tiny(tmp_path):
+    """The symmetric clip measures as symmetric (so the asymmetry reported for the base is the
+    base's); beta 0 is the base, which stays up, and beta 1 acts differently; bad flags refused."""
+    out = tmp_path / "mp"
+    r = _script("mirror_probe.py", "--tiny", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((out / "mirror_probe.json").read_text())
+    assert max(res["clip_asymmetry"]) < 1e-3
+    sym = res["symmetry"]["action"]
+    assert len(sym["asymmetry"]) == 12 and min(sym["spread"]) > 0 and max(sym["asymmetry"]) > 1e-3
+    rows = {row["beta"]: row for row in res["blend"]}
+    assert set(rows) == {0.0, 1.0} and rows[0.0]["survived"] == 1.0
+    assert rows[0.0]["yaw_rate"] != rows[1.0]["yaw_rate"]
+    md = (out / "mirror_probe.md").read_text()
+    assert "Command: `python experiments/mirror_probe.py --tiny" in md and _png_ok(out / "mirror_probe.png")
+    for bad in (["--betas", "3"], ["--steps", "50"], ["--policy", str(tmp_path / "nope.msgpack")]):
+        r = _script("mirror_probe.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
+        assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
+
+
 def test_command_oracle_tiny(tmp_path):
     """The oracle really commands the reference: on the same episodes its motion differs from the
     base policy's; one row per controller; bad ranges are refused before anything is written."""

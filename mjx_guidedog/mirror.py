@@ -1,0 +1,86 @@
+"""Left-right mirror image of the pre-training observation and action, and the mirror blend.
+
+Why: the walking base drifts right (-0.11 rad/s with no force) and no correction of the residual's
+size turns it left (experiments/results/correction_probe). The A1 is left-right symmetric, so the
+mirror image of the base, a_m(s) = M_a pi(M_o s), is a second frozen walking policy that drifts the
+other way (as far as the clip and the robot are symmetric: the A1's trunk COM sits 2 mm left of its
+centre). Blending the two, a = pi(s) + beta (a_m(s) - pi(s)), turns the one knob beta from the base's
+drift (beta = 0) through about straight (0.5) to its mirror's drift (1): steering authority that
+comes from the pre-trained policy itself, not from a learned correction.
+
+Mirror about the trunk's sagittal (x-z) plane:
+  joints / actions (12, legs FR FL RR RL x [abduction, hip, knee]): FR <-> FL and RR <-> RL swapped,
+      abduction negated (all four abduction axes point forward and the default abduction is 0;
+      ACTION_BOX is symmetric about it), hip and knee unchanged
+  IMU (roll, pitch, roll rate, pitch rate): roll and roll rate negated
+  reference frames: relative position (x, y, z) -> (x, -y, z) (heading frame); heading-free
+      quaternion (w, x, y, z) -> (w, -x, y, -z) (S R S with S = diag(1, -1, 1): rolls and yaws
+      reverse, pitches stay)
+The layout is GuideDogEnv._obs': HISTORY x 12 joint angles, HISTORY x 4 IMU, HISTORY x 12 previous
+actions, then len(FUTURE_STEPS) frames of FRAME_DIM (BASE_OBS_DIM = 160). Extras past 160 (the
+classifier's P(human), the command one-hot) are not part of the base's input and are not mirrored.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from .env.guidedog import BASE_OBS_DIM, FRAME_DIM, FUTURE_STEPS, HISTORY
+
+LEG_SWAP = np.array([3, 4, 5, 0, 1, 2, 9, 10, 11, 6, 7, 8])
+JOINT_SIGN = np.tile(np.array([-1.0, 1.0, 1.0]), 4)
+IMU_SIGN = np.array([-1.0, 1.0, -1.0, 1.0])  # roll, pitch, roll rate, pitch rate
+FRAME_POS_SIGN = np.array([1.0, -1.0, 1.0])
+QUAT_SIGN = np.array([1.0, -1.0, 1.0, -1.0])
+
+
+def _layout() -> tuple[np.ndarray, np.ndarray]:
+    """(perm, sign) over the BASE_OBS_DIM entries: mirror(obs)[i] = obs[perm[i]] * sign[i]."""
+    perm, sign = [], []
+
+    def block(rows: int, row_perm, row_sign):
+        start = len(perm)
+        for r in range(rows):
+            perm.extend(start + r * len(row_perm) + np.asarray(row_perm))
+            sign.extend(row_sign)
+
+    block(HISTORY, LEG_SWAP, JOINT_SIGN)  # joint angles
+    block(HISTORY, np.arange(4), IMU_SIGN)  # roll, pitch, their rates
+    block(HISTORY, LEG_SWAP, JOINT_SIGN)  # previous actions
+    frame_perm = np.concatenate([np.arange(7), 7 + LEG_SWAP])
+    frame_sign = np.concatenate([FRAME_POS_SIGN, QUAT_SIGN, JOINT_SIGN])
+    assert len(frame_perm) == FRAME_DIM
+    block(len(FUTURE_STEPS), frame_perm, frame_sign)
+    assert len(perm) == BASE_OBS_DIM, len(perm)
+    return np.asarray(perm), np.asarray(sign, np.float32)
+
+
+OBS_PERM, OBS_SIGN = _layout()
+
+
+def mirror_obs(obs):
+    """(..., >= 160) observation -> the mirrored 160-D base observation."""
+    return obs[..., OBS_PERM] * jnp.asarray(OBS_SIGN, obs.dtype)
+
+
+def mirror_action(a):
+    """(..., 12) normalised action (or joint angles, or joint-angle offsets) -> its mirror image."""
+    return a[..., LEG_SWAP] * jnp.asarray(JOINT_SIGN, a.dtype)
+
+
+def mirror_qpos(qpos, qadr):
+    """Free-joint qpos (x, y, z, quat, ...) with the joints at `qadr` -> the mirror-image pose
+    (world x-z plane): y negated, quaternion (w, -x, y, -z), joints mirrored."""
+    out = qpos.at[1].multiply(-1.0).at[3:7].multiply(jnp.asarray(QUAT_SIGN, qpos.dtype))
+    return out.at[qadr].set(mirror_action(qpos[qadr]))
+
+
+def blend(a_base, a_mirror, beta):
+    """pi + beta (a_m - pi), clipped to the action box; beta (...,) broadcast over the joints."""
+    return jnp.clip(a_base + jnp.asarray(beta)[..., None] * (a_mirror - a_base), -1.0, 1.0)
+
+
+def mirrored_act(policy, obs):
+    """The mirror-image policy's action a_m(s) = M_a pi(M_o s) (policy: mjx_guidedog.policy.Policy)."""
+    return mirror_action(policy.act(mirror_obs(obs[..., :BASE_OBS_DIM])))

@@ -1,0 +1,75 @@
+"""The left-right mirror of the base observation and action (mjx_guidedog/mirror.py)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_guidedog import mirror, motion, robot
+from mjx_guidedog import quat as Q
+from mjx_guidedog.env.guidedog import BASE_OBS_DIM, FUTURE_STEPS
+
+S = np.diag([1.0, -1.0, 1.0])  # reflection across the x-z plane
+
+
+def test_involution_and_blend():
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.normal(size=(5, BASE_OBS_DIM + 3)), jnp.float32)
+    m = mirror.mirror_obs(obs)
+    assert m.shape == (5, BASE_OBS_DIM)
+    np.testing.assert_allclose(mirror.mirror_obs(m), obs[:, :BASE_OBS_DIM], atol=0)
+    assert not np.allclose(m, obs[:, :BASE_OBS_DIM])
+    a = jnp.asarray(rng.uniform(-1, 1, (5, 12)), jnp.float32)
+    np.testing.assert_allclose(mirror.mirror_action(mirror.mirror_action(a)), a, atol=0)
+    b = jnp.asarray(rng.uniform(-1, 1, (5, 12)), jnp.float32)
+    np.testing.assert_allclose(mirror.blend(a, b, jnp.zeros(5)), a, atol=1e-7)
+    np.testing.assert_allclose(mirror.blend(a, b, jnp.ones(5)), b, atol=1e-7)
+    np.testing.assert_allclose(mirror.blend(a, b, jnp.full(5, 0.5)), (a + b) / 2, atol=1e-6)
+
+
+def test_joint_mirror_matches_the_a1_kinematics(robot_model):
+    """Mirrored joint angles put each foot where the other side's foot was, reflected."""
+    _, spec = robot_model
+    rng = np.random.default_rng(1)
+    q = robot.DEFAULT_POSE + rng.uniform(-0.4, 0.4, (6, 12))
+    feet = np.asarray(robot.foot_positions(spec, jnp.asarray(q)))
+    feet_m = np.asarray(robot.foot_positions(spec, mirror.mirror_action(jnp.asarray(q))))
+    np.testing.assert_allclose(feet_m[:, [1, 0, 3, 2]], feet @ S, atol=1e-5)
+
+
+def test_pose_mirror_reflects_rotations_and_imu(robot_model):
+    """mirror_qpos's quaternion is S R S, and the env's IMU reading (roll, pitch) of the mirrored
+    pose is the mirror layout's (-roll, pitch)."""
+    _, spec = robot_model
+    rng = np.random.default_rng(2)
+    qadr = np.asarray(spec.qpos_adr)
+    for _ in range(5):
+        quat = Q.normalize(jnp.asarray(rng.normal(size=4), jnp.float32) * jnp.asarray([3.0, 1, 1, 1]))
+        qpos = jnp.zeros(19).at[0:3].set(jnp.asarray(rng.normal(size=3))).at[3:7].set(quat)
+        qpos = qpos.at[qadr].set(jnp.asarray(robot.DEFAULT_POSE + rng.uniform(-0.3, 0.3, 12), jnp.float32))
+        qm = mirror.mirror_qpos(qpos, qadr)
+        np.testing.assert_allclose(np.asarray(qm[0:3]), np.asarray(qpos[0:3]) @ S, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(Q.to_matrix(qm[3:7])), S @ np.asarray(Q.to_matrix(quat)) @ S, atol=1e-5)
+        rpy, rpy_m = np.asarray(robot.quat_to_rpy(quat)), np.asarray(robot.quat_to_rpy(qm[3:7]))
+        np.testing.assert_allclose(rpy_m[:2], rpy[:2] * mirror.IMU_SIGN[:2], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(qm[qadr]), np.asarray(mirror.mirror_action(qpos[qadr])), atol=0)
+
+
+def test_reference_frames_mirror_to_half_a_stride_later(plain_env):
+    """The pace clip is left-right symmetric half a stride apart, so the observation's reference
+    frames at clip time t, mirrored, are those at t + T/2: this checks the frame layout (relative
+    position, heading-free quaternion, joints) against the env's own reference."""
+    env = plain_env[0]
+    T, dt = env.clip_duration, env.ctrl_dt
+
+    def frames(t):  # GuideDogEnv._obs' frame block for a robot on the clip's heading (0)
+        ts = t + jnp.asarray(FUTURE_STEPS, jnp.float32) * dt
+        fut, now = motion.frame_at(env.clip, ts), motion.frame_at(env.clip, jnp.asarray(t))
+        rot = Q.standardize(fut.root_quat)
+        return jnp.concatenate([fut.root_pos - now.root_pos, rot, fut.joints], -1).reshape(-1)
+
+    for t in (0.05, 0.2, 0.41):
+        obs = jnp.zeros(BASE_OBS_DIM).at[BASE_OBS_DIM - 76:].set(frames(t))
+        got = mirror.mirror_obs(obs)[BASE_OBS_DIM - 76:]
+        np.testing.assert_allclose(np.asarray(got), np.asarray(frames(t + T / 2)), atol=2e-3)
+        assert float(jnp.max(jnp.abs(frames(t) - frames(t + T / 2)))) > 0.05  # not trivially equal
