@@ -17,8 +17,14 @@ Mirror about the trunk's sagittal (x-z) plane:
       quaternion (w, x, y, z) -> (w, -x, y, -z) (S R S with S = diag(1, -1, 1): rolls and yaws
       reverse, pitches stay)
 The layout is GuideDogEnv._obs': HISTORY x 12 joint angles, HISTORY x 4 IMU, HISTORY x 12 previous
-actions, then len(FUTURE_STEPS) frames of FRAME_DIM (BASE_OBS_DIM = 160). Extras past 160 (the
-classifier's P(human), the command one-hot) are not part of the base's input and are not mirrored.
+actions, then len(FUTURE_STEPS) frames of FRAME_DIM (BASE_OBS_DIM = 160); then the optional extras
+(obs_layout): the classifier's P(human) stays (a force's mirror image is still a force) and the
+command one-hot swaps twist left and twist right.
+
+Training with it: REDQConfig.mirror_weight adds the symmetry loss of Yu, Turk & Liu (2018,
+"Learning symmetric and low-energy locomotion"), mirror_weight x mean_B || pi(s) - M_a pi(M_o s) ||^2,
+to the actor loss of the pre-training / fine-tuning stages (stages/offpolicy.py): a policy with a
+symmetric gait has equal authority to turn either way.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .env.guidedog import BASE_OBS_DIM, FRAME_DIM, FUTURE_STEPS, HISTORY
+from .env.perturbations import NUM_INTENTS, TWIST_LEFT, TWIST_RIGHT
 
 LEG_SWAP = np.array([3, 4, 5, 0, 1, 2, 9, 10, 11, 6, 7, 8])
 JOINT_SIGN = np.tile(np.array([-1.0, 1.0, 1.0]), 4)
@@ -57,6 +64,23 @@ def _layout() -> tuple[np.ndarray, np.ndarray]:
 
 
 OBS_PERM, OBS_SIGN = _layout()
+
+
+def obs_layout(classifier_input: bool = False, command_input: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(perm, sign) of the whole observation of an env with these extras (EnvConfig.obs), in
+    GuideDogEnv._obs' order: the base 160, P(human) (kept), the command one-hot (twists swapped)."""
+    perm, sign = [OBS_PERM], [OBS_SIGN]
+    n = BASE_OBS_DIM
+    if classifier_input:
+        perm.append(np.array([n]))
+        sign.append(np.ones(1, np.float32))
+        n += 1
+    if command_input:
+        swap = np.arange(NUM_INTENTS)
+        swap[[TWIST_LEFT, TWIST_RIGHT]] = [TWIST_RIGHT, TWIST_LEFT]
+        perm.append(n + swap)
+        sign.append(np.ones(NUM_INTENTS, np.float32))
+    return np.concatenate(perm), np.concatenate(sign)
 
 
 def mirror_obs(obs):

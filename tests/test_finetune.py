@@ -520,3 +520,16 @@ def test_follow_compare_puts_the_three_policies_in_one_table(smoke_runs, base_po
     assert r.returncode == 2 and "different pre-trained policies" in r.stderr and not (tmp_path / "bad").exists()
     r = run("--residual", tmp_path, "--out-dir", tmp_path / "bad")
     assert r.returncode == 2 and "missing config.json" in r.stderr and not (tmp_path / "bad").exists()
+
+
+def test_mirror_weight_is_refused_where_there_is_no_mirror_image():
+    """redq.mirror_weight: negative is refused everywhere, > 0 by the residual stage (its input,
+    the base's features and the classifier's, has no mirror image), accepted by pretrain."""
+    from mjx_guidedog.agents.redq import REDQConfig
+    from mjx_guidedog.stages import pretrain, residual
+
+    smoke = residual.PRESETS["smoke"]
+    assert "mirror_weight" in dataclasses.replace(smoke, redq=dataclasses.replace(smoke.redq, mirror_weight=0.1)).validate()
+    assert "mirror_weight" in REDQConfig(mirror_weight=-1.0).validate()
+    pre = pretrain.PRESETS["smoke"]
+    assert dataclasses.replace(pre, redq=dataclasses.replace(pre.redq, mirror_weight=0.1)).validate() is None

@@ -73,3 +73,30 @@ def test_reference_frames_mirror_to_half_a_stride_later(plain_env):
         got = mirror.mirror_obs(obs)[BASE_OBS_DIM - 76:]
         np.testing.assert_allclose(np.asarray(got), np.asarray(frames(t + T / 2)), atol=2e-3)
         assert float(jnp.max(jnp.abs(frames(t) - frames(t + T / 2)))) > 0.05  # not trivially equal
+
+
+def test_extras_layout_and_the_trainers_normalised_mirror():
+    """The command one-hot's twists swap, P(human) stays; the trainer's map on normalised
+    observations is normalise(mirror(raw)) under a normaliser whose statistics are not symmetric."""
+    from mjx_guidedog.agents import normalizer as nz
+    from mjx_guidedog.env import EnvConfig, ObsConfig
+    from mjx_guidedog.env.perturbations import TWIST_LEFT, TWIST_RIGHT
+    from mjx_guidedog.stages.offpolicy import mirror_maps
+
+    perm, sign = mirror.obs_layout(classifier_input=True, command_input=True)
+    raw = np.arange(BASE_OBS_DIM + 5, dtype=np.float32)
+    m = raw[perm] * sign
+    assert m[BASE_OBS_DIM] == raw[BASE_OBS_DIM]
+    cmd, cmd_m = raw[BASE_OBS_DIM + 1:], m[BASE_OBS_DIM + 1:]
+    assert cmd_m[TWIST_LEFT] == cmd[TWIST_RIGHT] and cmd_m[TWIST_RIGHT] == cmd[TWIST_LEFT] and cmd_m[0] == cmd[0]
+    np.testing.assert_array_equal(m[:BASE_OBS_DIM], np.asarray(mirror.mirror_obs(jnp.asarray(raw))))
+    rng = np.random.default_rng(3)
+    cfg = EnvConfig(obs=ObsConfig(classifier_input=True, command_input=True))
+    d = len(perm)
+    norm = nz.NormState(mean=jnp.asarray(rng.normal(size=d), jnp.float32),
+                        var=jnp.asarray(rng.uniform(0.5, 2.0, d), jnp.float32), count=jnp.ones(()))
+    obs = jnp.asarray(rng.normal(size=(4, d)), jnp.float32)
+    obs_fn, act_fn = mirror_maps(cfg, norm)
+    np.testing.assert_allclose(np.asarray(obs_fn(nz.normalize(norm, obs))),
+                               np.asarray(nz.normalize(norm, obs[:, perm] * sign)), atol=1e-5)
+    assert act_fn is mirror.mirror_action

@@ -83,7 +83,7 @@ def test_critic_and_actor_losses_by_hand(tiny):
     expect = np.mean([(v - np.asarray(y)) ** 2 for v in values])
     assert float(loss) == pytest.approx(expect, rel=1e-5)
     key = jax.random.PRNGKey(3)
-    a_loss, (logp, _) = agent.actor_loss(st.actor, st.critic, st.log_alpha, batch.obs, key)
+    a_loss, (logp, _, _) = agent.actor_loss(st.actor, st.critic, st.log_alpha, batch.obs, key)
     a, _ = nets.sample_action(agent.actor_net, st.actor, batch.obs, key)
     log_std = nets.LOG_STD_MIN + 0.5 * (nets.LOG_STD_MAX - nets.LOG_STD_MIN)
     lp = _logp_by_hand(a, log_std)
@@ -101,7 +101,7 @@ def test_anchor_term_by_hand_and_the_anchor_stays_frozen(tiny):
     other = agent.init(jax.random.PRNGKey(11)).actor  # an anchor whose actions differ from tanh(0)
     key = jax.random.PRNGKey(3)
     plain, _ = agent.actor_loss(st.actor, st.critic, st.log_alpha, batch.obs, key, other)
-    with_w, (_, dist) = anch.actor_loss(st.actor, st.critic, st.log_alpha, batch.obs, key, other)
+    with_w, (_, dist, _) = anch.actor_loss(st.actor, st.critic, st.log_alpha, batch.obs, key, other)
     a_anchor = np.tanh(np.asarray(nets.Actor((8, 8), ACT).apply(other, batch.obs)[0], np.float64))
     by_hand = np.sum(a_anchor ** 2, -1)  # the actor's own action is tanh(0) = 0
     np.testing.assert_allclose(dist, by_hand, rtol=1e-5, atol=1e-7)
@@ -127,6 +127,34 @@ def test_anchor_pulls_the_actor_back(tiny):
     new, _ = jax.jit(lambda s: ft.update(s, lambda k: batch, jax.random.PRNGKey(4), 20))(start)
     d1 = float(jnp.mean(jnp.sum(jnp.square(ft.act(new.actor, batch.obs) - ft.act(new.actor_anchor, batch.obs)), -1)))
     assert d0 > 1e-3 and d1 < 0.5 * d0
+
+
+def test_mirror_term_by_hand_and_it_symmetrises_the_actor(tiny):
+    """mirror_weight w adds w * mean_B ||tanh(mu(s)) - M_a tanh(mu(M_o s))||^2 (here M_o s = -s,
+    M_a a = -a: a symmetric actor is odd); with flat critics FT's actor trained on it becomes
+    more symmetric, and the update logs the distance."""
+    agent, st, batch, _ = tiny
+    w = 2.0
+    sym = REDQ(REDQConfig(**{**agent.cfg.__dict__, "mirror_weight": w}), OBS, ACT)
+    actor = agent.init(jax.random.PRNGKey(13)).actor  # not odd: its biases are random
+    neg = lambda x: -x
+    key = jax.random.PRNGKey(3)
+    plain, _ = agent.actor_loss(actor, st.critic, st.log_alpha, batch.obs, key, None, (-batch.obs, neg))
+    with_w, (_, _, mdist) = sym.actor_loss(actor, st.critic, st.log_alpha, batch.obs, key, None, (-batch.obs, neg))
+    mu = lambda x: np.tanh(np.asarray(nets.Actor((8, 8), ACT).apply(actor, x)[0], np.float64))
+    by_hand = np.sum((mu(batch.obs) + mu(-batch.obs)) ** 2, -1)
+    np.testing.assert_allclose(mdist, by_hand, rtol=1e-4, atol=1e-6)
+    assert by_hand.mean() > 1e-4
+    assert float(with_w) == pytest.approx(float(plain) + w * by_hand.mean(), rel=1e-5, abs=1e-6)
+    ft = REDQ(REDQConfig(**{**agent.cfg.__dict__, "variant": "ft", "mirror_weight": 1.0, "actor_lr": 1e-2}), OBS, ACT)
+    start = st.replace(actor=actor)
+    new, m = jax.jit(lambda s: ft.update(s, lambda k: batch, jax.random.PRNGKey(4), 20, mirror=(neg, neg)))(start)
+    d1 = np.sum((np.asarray(ft.act(new.actor, batch.obs))
+                 + np.asarray(ft.act(new.actor, -batch.obs))) ** 2, -1).mean()
+    assert d1 < 0.5 * by_hand.mean() and float(m["mirror_dist"]) > 0
+    # without the mirror maps (or at weight 0) there is no term and no metric
+    _, m0 = jax.jit(lambda s: agent.update(s, lambda k: batch, jax.random.PRNGKey(4), 1))(start)
+    assert "mirror_dist" not in m0
 
 
 def test_ft_variant_target_uses_target_actor_and_no_entropy(tiny):

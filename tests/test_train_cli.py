@@ -102,6 +102,7 @@ def test_workdir_with_another_config_is_refused(smoke_run):
     (["--preset", "huge"], "not a preset"),
     (["--steps", "-5"], "--steps"),
     (["--set", "redq.subset_size=20"], "subset_size"),
+    (["--set", "redq.mirror_weight=-1"], "mirror_weight"),
     (["--devices", "-1"], "--devices"),
     (["--devices", "64"], "JAX sees"),
     (["--stage", "classifier", "--devices", "2"], "one device"),
@@ -170,9 +171,13 @@ def test_init_starts_pretraining_from_an_earlier_run(tmp_path, smoke_run):
         assert has_critics == (pre.agent is not None)
 
     run = tmp_path / "from_init"
-    r = _run(["--workdir", str(run), "--perturb", "both", "--init", str(wd), "--set", "train.initial_random_steps=0"])
+    # with the symmetry loss on (redq.mirror_weight): the trainer's mirror maps reach the update
+    r = _run(["--workdir", str(run), "--perturb", "both", "--init", str(wd), "--set", "train.initial_random_steps=0",
+              "--set", "redq.mirror_weight=0.1"])
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads((run / "config.json").read_text())["init"] == str(wd)
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any(row.get("mirror_dist", 0) > 0 for row in rows)
     bad = _run(["--workdir", str(tmp_path / "bad"), "--init", str(wd), "--set", "redq.actor_hidden=[16,16]"], timeout=180)
     assert bad.returncode == 2 and "actor_hidden" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "bad").exists()

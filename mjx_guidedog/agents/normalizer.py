@@ -53,3 +53,8 @@ def std(state: NormState) -> jax.Array:
 
 def normalize(state: NormState, obs: jax.Array) -> jax.Array:
     return jnp.clip((obs - state.mean) / std(state), -CLIP, CLIP)
+
+
+def denormalize(state: NormState, obs_norm: jax.Array) -> jax.Array:
+    """Inverse of normalize inside the clip (a clipped entry comes back at mean +- CLIP std)."""
+    return obs_norm * std(state) + state.mean

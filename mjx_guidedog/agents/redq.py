@@ -17,6 +17,14 @@ Anchor (config `anchor_weight`, both variants): the actor loss may add
 the anchor being the actor the run started from (REDQState.actor_anchor, frozen). It is for runs
 that start from a pre-trained actor with fresh critics: the gradient of a barely trained critic
 moves a walking actor anywhere, the anchor keeps it near the walk until the critics know better.
+
+Mirror symmetry (config `mirror_weight`, both variants; Yu, Turk & Liu 2018): the actor loss may add
+    mirror_weight * mean_B || tanh(mean_theta(s)) - M_a tanh(mean_theta(M_o s)) ||^2,
+M_o / M_a the left-right mirror of the observation / action, which the caller passes to `update`
+(`mirror=(obs_fn, act_fn)`, obs_fn on normalised observations: mjx_guidedog/mirror.py and
+stages/offpolicy.py). For robots whose body and task are symmetric: the gait learned without it
+can be lopsided (experiments/results/mirror_probe: the walking base drifts right and cannot turn
+left), one learned with it has the same authority both ways.
 """
 
 from __future__ import annotations
@@ -66,6 +74,10 @@ class REDQConfig:
     # over the minibatch) between the actor's deterministic action and the anchor's, in the units
     # of Q (reward x steps). 0 = off (pre-training from scratch); the distance is logged either way.
     anchor_weight: float = 0.0
+    # Weight of the symmetry loss (squared distance, normalised action units summed over the
+    # joints, between the action and the mirror image of the action on the mirrored observation),
+    # in the units of Q. 0 = off; > 0 needs the caller's mirror maps (update(..., mirror=...)).
+    mirror_weight: float = 0.0
 
     def validate(self):
         if not 1 <= self.subset_size <= self.num_critics:
@@ -78,6 +90,8 @@ class REDQConfig:
             return f"redq.critic_dtype must be one of {', '.join(CRITIC_DTYPES)}"
         if not self.anchor_weight >= 0:
             return "redq.anchor_weight must be >= 0"
+        if not self.mirror_weight >= 0:
+            return "redq.mirror_weight must be >= 0"
         return None
 
 
@@ -197,8 +211,10 @@ class REDQ:
         return st.replace(critic=critic, critic_target=tgt, critic_opt=opt), metrics
 
     # ----------------------------------------------------------------------------------- actor
-    def actor_loss(self, actor_params, critic_params, log_alpha, obs, key, anchor_params=None):
-        """(loss, (log pi (B,), anchor distance (B,))); the anchor term only with anchor_params."""
+    def actor_loss(self, actor_params, critic_params, log_alpha, obs, key, anchor_params=None, mirror=None):
+        """(loss, (log pi (B,), anchor distance (B,), mirror distance (B,))); the anchor term only
+        with anchor_params, the symmetry term only with mirror = (mirrored normalised obs (B, D),
+        action mirror map) and mirror_weight > 0."""
         if self.cfg.variant == "ft":
             a = self.act(actor_params, obs)
             logp = jnp.zeros(obs.shape[0])
@@ -208,19 +224,32 @@ class REDQ:
             alpha = jnp.exp(log_alpha)
         q = jnp.mean(self.q_all(critic_params, obs, a), axis=0)  # mean over ALL heads (REDQ)
         loss = jnp.mean(alpha * logp - q)
-        if anchor_params is None:
-            return loss, (logp, jnp.zeros(obs.shape[0]))
-        dist = jnp.sum(jnp.square(self.act(actor_params, obs) - self.act(anchor_params, obs)), -1)
-        return loss + self.cfg.anchor_weight * jnp.mean(dist), (logp, dist)
+        zero = jnp.zeros(obs.shape[0])
+        mean_a = self.act(actor_params, obs)
+        dist = zero
+        if anchor_params is not None:
+            dist = jnp.sum(jnp.square(mean_a - self.act(anchor_params, obs)), -1)
+            loss = loss + self.cfg.anchor_weight * jnp.mean(dist)
+        mdist = zero
+        if mirror is not None and self.cfg.mirror_weight > 0:
+            obs_m, act_mirror = mirror
+            mdist = jnp.sum(jnp.square(mean_a - act_mirror(self.act(actor_params, obs_m))), -1)
+            loss = loss + self.cfg.mirror_weight * jnp.mean(mdist)
+        return loss, (logp, dist, mdist)
 
-    def actor_step(self, st: REDQState, obs, key) -> tuple[REDQState, dict]:
-        (loss, (logp, dist)), grads = jax.value_and_grad(self.actor_loss, has_aux=True)(
-            st.actor, st.critic, st.log_alpha, obs, key, st.actor_anchor)
+    def actor_step(self, st: REDQState, obs, key, mirror=None) -> tuple[REDQState, dict]:
+        """mirror: None or (normalised-obs mirror, action mirror) (REDQConfig.mirror_weight)."""
+        m = None if mirror is None else (mirror[0](obs), mirror[1])
+        (loss, (logp, dist, mdist)), grads = jax.value_and_grad(self.actor_loss, has_aux=True)(
+            st.actor, st.critic, st.log_alpha, obs, key, st.actor_anchor, m)
         grads = self._mean(grads)
         upd, opt = self.actor_tx.update(grads, st.actor_opt, st.actor)
         actor = optax.apply_updates(st.actor, upd)
         st = st.replace(actor=actor, actor_opt=opt)
-        metrics = self._mean({"actor_loss": loss, "entropy": -jnp.mean(logp), "anchor_dist": jnp.mean(dist)})
+        metrics = {"actor_loss": loss, "entropy": -jnp.mean(logp), "anchor_dist": jnp.mean(dist)}
+        if m is not None:
+            metrics["mirror_dist"] = jnp.mean(mdist)
+        metrics = self._mean(metrics)
         if self.cfg.variant == "ft":
             st = st.replace(actor_target=optax.incremental_update(actor, st.actor_target, self.cfg.tau))
         else:
@@ -235,11 +264,13 @@ class REDQ:
 
     # ------------------------------------------------------------------------------- the scan
     def update(self, st: REDQState, sample: Callable[[jax.Array], Transition], key,
-               num_actor_updates: int, update_actor=True) -> tuple[REDQState, dict]:
+               num_actor_updates: int, update_actor=True, mirror=None) -> tuple[REDQState, dict]:
         """num_actor_updates x (G critic updates, then one actor update), all inside lax.scan.
         `sample(key)` returns a minibatch with normalised observations. update_actor (a Python or
         traced bool): False keeps the actor, its target, the temperature and their optimiser
-        states as they are (critic warm-up; the actor step is still computed, its result dropped)."""
+        states as they are (critic warm-up; the actor step is still computed, its result dropped).
+        mirror: (obs_fn, act_fn) for the symmetry loss (REDQConfig.mirror_weight), obs_fn mapping
+        a normalised minibatch to the normalised mirror images."""
         G = self.cfg.critic_updates_per_actor_update
 
         def critic_body(st, k):
@@ -249,7 +280,7 @@ class REDQ:
         def outer(st, k):
             kc, kb, ka = jax.random.split(k, 3)
             st, cm = jax.lax.scan(critic_body, st, jax.random.split(kc, G))
-            new, am = self.actor_step(st, sample(kb).obs, ka)
+            new, am = self.actor_step(st, sample(kb).obs, ka, mirror)
             if update_actor is not True:
                 keep = lambda a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(update_actor, x, y), a, b)
                 new = new.replace(**{f: keep(getattr(new, f), getattr(st, f)) for f in

@@ -35,6 +35,7 @@ import numpy as np
 from .. import checkpoint as ckpt
 from .. import config as config_lib
 from .. import distributed
+from .. import mirror as mirror_lib
 from ..agents import normalizer as nz
 from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
@@ -195,6 +196,15 @@ class MeshParallel:
         return jax.random.fold_in(k, jax.lax.axis_index(self.axis)) if self.axis else k
 
 
+def mirror_maps(env_cfg: EnvConfig, norm: nz.NormState):
+    """(obs_fn, act_fn) for redq.mirror_weight: obs_fn maps a normalised minibatch of this env's
+    observations to the normalised mirror images (denormalise, mirror, normalise under the same
+    normaliser: its statistics need not be symmetric), act_fn mirrors 12-joint actions."""
+    perm, sign = mirror_lib.obs_layout(env_cfg.obs.classifier_input, env_cfg.obs.command_input)
+    sign = jnp.asarray(sign)
+    return (lambda x: nz.normalize(norm, nz.denormalize(norm, x)[..., perm] * sign), mirror_lib.mirror_action)
+
+
 class OffPolicyTrainer(MeshParallel):
     """Builds the jitted iteration functions for one (env config, REDQ config, loop config)."""
 
@@ -215,6 +225,8 @@ class OffPolicyTrainer(MeshParallel):
         self.env = GuideDogEnv(env_cfg, num_envs=loop.num_envs)
         self.batched = BatchedEnv(self.env, loop.num_envs)
         self.obs_dim, self.act_dim = self.env.observation_size, self.env.action_size
+        if redq_cfg.mirror_weight > 0 and self.act_dim != 12:
+            raise ValueError(f"redq.mirror_weight mirrors a 12-joint action; this env's action has {self.act_dim}")
         self.agent = REDQ(redq_cfg, self.obs_dim, self.act_dim, axis_name=self.axis)
         self.num_actor_updates = loop.critic_updates_per_iter // G
         self.sample_reuse = loop.critic_updates_per_iter * redq_cfg.batch_size / loop.insert_size
@@ -312,8 +324,9 @@ class OffPolicyTrainer(MeshParallel):
                 b = replay.sample(buffer, self._device_key(k), self.local_batch)
                 return b._replace(obs=nz.normalize(norm, b.obs), next_obs=nz.normalize(norm, b.next_obs))
 
+            mirror = mirror_maps(self.env_cfg, norm) if self.redq_cfg.mirror_weight > 0 else None
             agent_state, um = agent.update(ts.agent, sample, k_update, self.num_actor_updates,
-                                           l.actor_learns(ts.env_steps))
+                                           l.actor_learns(ts.env_steps), mirror=mirror)
             metrics.update(um)
             updates = updates + self.loop.critic_updates_per_iter
         ts = TrainState(agent=agent_state, norm=norm, env=env_state, buffer=buffer, key=key,
@@ -416,7 +429,7 @@ def resolve_devices(n: int) -> int:
 
 
 CURVE_KEYS = ("eval_return", "eval_length", "train_episode_return", "train_episode_length", "reward",
-              "critic_loss", "q_mean", "alpha", "classifier_accuracy", "intent_accuracy_feedback")  # (absent keys: no panel)
+              "critic_loss", "q_mean", "alpha", "mirror_dist", "classifier_accuracy", "intent_accuracy_feedback")  # (absent keys: no panel)
 
 
 def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,

@@ -118,6 +118,8 @@ class ResidualConfig:
             return "intent_hidden must be >= 0, and > 0 only with obs_window > 0 (the steps it reads)"
         if self.intent_oracle and not self.intent_hidden:
             return "intent_oracle replaces the intent decoder's input: set intent_hidden > 0 too"
+        if self.redq.mirror_weight > 0:
+            return "redq.mirror_weight is for the pretrain and finetune stages (the residual's input has no mirror image)"
         if not self.residual_scale > 0:
             return "residual_scale must be > 0"
         if self.correction_weight < 0:
