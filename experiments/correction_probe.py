@@ -169,8 +169,9 @@ def mirror(coef):
     the left legs move half a stride after the right ones)."""
     import numpy as np
 
-    legs = np.asarray(coef).reshape(coef.shape[:-1] + (4, 3))[..., [1, 0, 3, 2], :] * np.array([-1.0, 1.0, 1.0])
-    out = legs.reshape(coef.shape).copy()
+    from mjx_guidedog.mirror import JOINT_SIGN, LEG_SWAP
+
+    out = np.asarray(coef)[..., LEG_SWAP] * JOINT_SIGN
     out[..., 1:, :] *= -1.0
     return out
 

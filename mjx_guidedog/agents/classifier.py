@@ -277,17 +277,17 @@ def mirror_features(windows, features=("torque",)):
     the same label. Legs FR, FL, RR, RL -> FL, FR, RL, RR; rotations about the x axis (hip
     abduction angle/torque/velocity, roll, roll rate) change sign, those about y do not.
     Works on numpy and jax arrays."""
+    from ..mirror import IMU_SIGN, JOINT_SIGN, LEG_SWAP  # the policy observation's mirror, same conventions
+
     xp = jnp if isinstance(windows, jax.Array) else np
     parts, start = [], 0
     for f in features:
         d = FEATURE_DIMS[f]
         x = windows[..., start:start + d]
         if f in ("torque", "joint_vel"):
-            legs = x.reshape(x.shape[:-1] + (4, 3))[..., [1, 0, 3, 2], :]
-            legs = legs * xp.asarray([-1.0, 1.0, 1.0], dtype=x.dtype)
-            x = legs.reshape(x.shape)
+            x = x[..., LEG_SWAP] * xp.asarray(JOINT_SIGN, dtype=x.dtype)
         elif f == "imu":  # roll, pitch, roll rate, pitch rate
-            x = x * xp.asarray([-1.0, 1.0, -1.0, 1.0], dtype=x.dtype)
+            x = x * xp.asarray(IMU_SIGN, dtype=x.dtype)
         parts.append(x)
         start += d
     return xp.concatenate(parts, -1)
