@@ -182,7 +182,7 @@ def main(argv=None) -> int:
     res, (acts, joints, phases, up) = jax.device_get(run(jax.random.PRNGKey(a.seed), 0.0))
     bar.update(1)
     if not np.asarray(up)[-1].all():
-        raise SystemExit("mirror_probe: the base fell in a force-free episode; its limit cycle is undefined")
+        raise SystemExit(f"mirror_probe: {a.policy} fell in a force-free episode; its gait has no limit cycle to compare")
     np_mirror = lambda x: np.asarray(mirror.mirror_action(jnp.asarray(x, jnp.float32)))
     sym = {}
     ph = np.asarray(phases)[SETTLE:].reshape(-1)

@@ -1,12 +1,13 @@
 """Left-right mirror image of the pre-training observation and action, and the mirror blend.
 
 Why: the walking base drifts right (-0.11 rad/s with no force) and no correction of the residual's
-size turns it left (experiments/results/correction_probe). The A1 is left-right symmetric, so the
-mirror image of the base, a_m(s) = M_a pi(M_o s), is a second frozen walking policy that drifts the
-other way (as far as the clip and the robot are symmetric: the A1's trunk COM sits 2 mm left of its
-centre). Blending the two, a = pi(s) + beta (a_m(s) - pi(s)), turns the one knob beta from the base's
-drift (beta = 0) through about straight (0.5) to its mirror's drift (1): steering authority that
-comes from the pre-trained policy itself, not from a learned correction.
+size turns it left (experiments/results/correction_probe). The A1 and the pace clip are left-right
+symmetric (the A1's trunk COM sits 2 mm left of its centre), so a symmetric gait would turn as
+easily either way, and the mirror image of a symmetric base, a_m(s) = M_a pi(M_o s), would be a
+second walking policy; blending the two, pi + beta (a_m - pi) (`blend`), would steer. Measured
+(experiments/mirror_probe.py, results/mirror_probe): the walking base's gait is far from
+symmetric and its mirror image falls, so this module's use is the symmetry loss below and the
+measurement itself.
 
 Mirror about the trunk's sagittal (x-z) plane:
   joints / actions (12, legs FR FL RR RL x [abduction, hip, knee]): FR <-> FL and RR <-> RL swapped,
