@@ -4,7 +4,7 @@
 # under the held-out people's gait force (100 episodes x 600 steps, DR off); results in $OUT.
 # Example with several reference speeds: SET='--set env.episode.reference_rate=[0.6,1.2]' REFSPEED=1
 # (YAWS="-0.4 -0.2 0 0.2 0.4" with REFSPEED=1 also sweeps turning references, for runs with
-# env.episode.reference_yaw_rate)
+# env.episode.reference_yaw_rate). MIRROR_PROBE=1 adds experiments/mirror_probe.py on the policy.
 set -u
 source experiments/gpu/setup.sh
 VARIANT=${VARIANT:-both}
@@ -24,5 +24,9 @@ python3 -m mjx_guidedog.evaluate $RUN --perturb gait --gait-split heldout --out 
 # REFSPEED=1: also the policy on its clip played at 0.5-1.2x (for runs with env.episode.reference_rate)
 if [ -n "${REFSPEED:-}" ]; then
   python3 experiments/reference_speed.py --policy $RUN/policy.msgpack --out-dir $OUT/reference_speed ${YAWS:+--yaw-rates $YAWS} > $OUT/reference_speed.log 2>&1
+fi
+# MIRROR_PROBE=1: also the policy's gait symmetry and mirror blend (for runs with redq.mirror_weight)
+if [ -n "${MIRROR_PROBE:-}" ]; then
+  python3 experiments/mirror_probe.py --policy $RUN/policy.msgpack --out-dir $OUT/mirror_probe > $OUT/mirror_probe.log 2>&1
 fi
 tail -3 $OUT/train.log; cat $OUT/eval_gait_heldout/eval.md 2>/dev/null | head -20
