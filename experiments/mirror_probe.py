@@ -188,7 +188,8 @@ def main(argv=None) -> int:
     ph = np.asarray(phases)[SETTLE:].reshape(-1)
     for name, x in (("action", np.asarray(acts)), ("joint_angle", np.asarray(joints))):
         cycle, mirrored, asym, spread = symmetry(x[SETTLE:].reshape(-1, 12), ph, np_mirror)
-        sym[name] = {"cycle": cycle.tolist(), "mirrored": mirrored.tolist(), "asymmetry": asym.tolist(),
+        # the limit cycles at 1e-4 (normalised units / rad): what the plot needs, a third of the bytes
+        sym[name] = {"cycle": cycle.round(4).tolist(), "mirrored": mirrored.round(4).tolist(), "asymmetry": asym.tolist(),
                      "spread": spread.tolist()}
     grid = np.arange(4 * GRID) / (4 * GRID)  # the clip's own joint angles, as actions, over one stride
     clip_act = np.asarray(target_to_action(motion.frame_at(env.clip, jnp.asarray(grid * env.clip_duration, jnp.float32)).joints))
