@@ -170,7 +170,7 @@ def main(argv=None) -> int:
             out = (nx, up, n + counted, yaw_start, jnp.where(counted, yaw_now, yaw),
                    fwd + counted * nx.metrics["forward_speed"])
             phase = (env.clip_time(s.info["env"], s.info["steps"]) / env.clip_duration) % 1.0
-            return out, (act, s.pipeline_state.qpos[:, env.qadr], phase, up)
+            return out, (act, s.pipeline_state.qpos[:, env.qadr], phase)
 
         init = (s, jnp.ones(E, bool), jnp.zeros(E), yaw0, yaw0, jnp.zeros(E))
         (_, alive, n, yaw_start, yaw, fwd), trace = jax.lax.scan(body, init, None, a.steps)
@@ -179,9 +179,9 @@ def main(argv=None) -> int:
                     survived=alive), trace
 
     bar = Progress(len(a.betas) + 1, unit="rollouts", desc="mirror probe")
-    res, (acts, joints, phases, up) = jax.device_get(run(jax.random.PRNGKey(a.seed), 0.0))
+    res, (acts, joints, phases) = jax.device_get(run(jax.random.PRNGKey(a.seed), 0.0))
     bar.update(1)
-    if not np.asarray(up)[-1].all():
+    if not np.asarray(res["survived"]).all():
         raise SystemExit(f"mirror_probe: {a.policy} fell in a force-free episode; its gait has no limit cycle to compare")
     np_mirror = lambda x: np.asarray(mirror.mirror_action(jnp.asarray(x, jnp.float32)))
     sym = {}
@@ -196,7 +196,9 @@ def main(argv=None) -> int:
     _, _, clip_asym, _ = symmetry(clip_act, grid, np_mirror)
     rows = []
     for beta in a.betas:
-        r = {k: np.asarray(v) for k, v in jax.device_get(run(jax.random.PRNGKey(a.seed), beta)[0]).items()}
+        # beta = 0 is the base run above (the same key, the same episodes)
+        out = res if beta == 0.0 else jax.device_get(run(jax.random.PRNGKey(a.seed), beta)[0])
+        r = {k: np.asarray(v) for k, v in out.items()}
         rows.append({"beta": beta, "survived": float(r["survived"].mean()), "yaw_rate": float(r["yaw_rate"].mean()),
                      "yaw_rate_std": float(r["yaw_rate"].std()), "forward_speed": float(r["forward"].mean()),
                      "steps_up": float(r["n"].mean() + BLEND_START)})

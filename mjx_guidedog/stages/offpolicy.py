@@ -225,8 +225,6 @@ class OffPolicyTrainer(MeshParallel):
         self.env = GuideDogEnv(env_cfg, num_envs=loop.num_envs)
         self.batched = BatchedEnv(self.env, loop.num_envs)
         self.obs_dim, self.act_dim = self.env.observation_size, self.env.action_size
-        if redq_cfg.mirror_weight > 0 and self.act_dim != 12:
-            raise ValueError(f"redq.mirror_weight mirrors a 12-joint action; this env's action has {self.act_dim}")
         self.agent = REDQ(redq_cfg, self.obs_dim, self.act_dim, axis_name=self.axis)
         self.num_actor_updates = loop.critic_updates_per_iter // G
         self.sample_reuse = loop.critic_updates_per_iter * redq_cfg.batch_size / loop.insert_size
