@@ -1,6 +1,6 @@
 """Can a correction of the residual's size move the base the way the person asks at all?
 
-    python experiments/correction_probe.py [--run RESIDUAL_RUN] [--scale 0.1] [--basis constant|phase] [--population 24]
+    python experiments/correction_probe.py [--run RESIDUAL_RUN] [--base POLICY] [--scale 0.1] [--basis constant|phase] [--population 24]
         [--episodes-per-candidate 32] [--iterations 8] [--episodes 100] [--steps 165] [--seed 0]
         [--out-dir DIR] [--tiny]
 
@@ -25,7 +25,9 @@ Search: the cross-entropy method, per intent. Each iteration samples `--populati
 early, and refits the mean and std to the best quarter. Episodes: the follow evaluation
 (mjx_guidedog/follow_eval.py: 1 s walking, then 4 s of one reactive intent, DR off, deterministic
 base) in the residual run's env (`--run`: its config.json, as experiments/follow_compare.py reads it;
-default the 3 N cap run), new episodes every iteration.
+default the 3 N cap run), new episodes every iteration. `--base`: another pre-trained policy (a
+policy.msgpack with the same 160-D observation) in place of the run's own base, to ask the same
+question of another gait in the same episodes.
 
 Then the final evaluation, on the same `--episodes` episodes (key `--seed`, those of
 follow_compare.py) for: the base alone; "constant per intent" (the search's mean delta for the
@@ -74,6 +76,8 @@ def parse_args(argv=None):
     p.add_argument("--tiny", action="store_true", help="CPU-sized CI version")
     p.add_argument("--run", type=Path, default=RUN,
                    help="a --stage residual run directory whose env (and base policy) the probe uses")
+    p.add_argument("--base", type=Path, default=None,
+                   help="a policy.msgpack to probe instead of the run's own base policy (same env)")
     p.add_argument("--scale", type=float, default=None, help="largest correction per joint (action units; 0.1)")
     p.add_argument("--basis", choices=("constant", "phase"), default=None,
                    help="constant offset per intent, or phase-locked to the reference stride (see above)")
@@ -108,6 +112,8 @@ def parse_args(argv=None):
             p.error(f"--from-json: {a.from_json} is not a readable correction_probe.json ({type(e).__name__}: {e})")
     a.basis = a.basis or "constant"
     a.scale = 0.1 if a.scale is None else a.scale
+    if a.base is not None and not a.base.is_file():
+        p.error(f"--base: {a.base} is not a file (a policy.msgpack)")
     if a.final_cap is not None and not 0 <= a.final_cap <= 100:
         p.error("--final-cap must be in [0, 100] N")
     if not 0 < a.scale <= 1:
@@ -329,7 +335,18 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     _, env_cfg, init = follow_compare.controllers(SimpleNamespace(finetune=None, residual=a.run, arm_tau=None))
-    pol = policy_lib.load(init)
+    if a.source is not None and a.base is None and a.source.get("policy"):
+        init = pt.REPO / a.source["policy"]  # the base the deltas were searched on
+    try:
+        pol = policy_lib.load(init if a.base is None else a.base)
+        own = policy_lib.load(init) if a.base is not None else pol
+    except Exception as e:  # noqa: BLE001 - any unreadable file: one line, exit 2
+        print(f"error: base policy could not be loaded ({type(e).__name__}: {e})", file=sys.stderr)
+        return 2
+    if pol.obs_dim != own.obs_dim:
+        print(f"error: --base {a.base} reads {pol.obs_dim} observations, the run's base {own.obs_dim}", file=sys.stderr)
+        return 2
+    init = init if a.base is None else a.base
     if a.source is None:
         env = GuideDogEnv(follow_eval.follow_env_config(env_cfg, a.steps),
                           num_envs=a.population * a.episodes_per_candidate)

@@ -343,14 +343,18 @@ def test_correction_probe_tiny(tmp_path):
     assert "Command: `python experiments/correction_probe.py --tiny" in md and _png_ok(out / "correction_probe.png")
     assert [r_[0] for r_ in _rows(md)[1:4]] == ["base", "constant per intent", "constant, intent-blind"]
     # the same deltas evaluated again with no force: nothing at the handle, the deltas kept
+    # (on another base: --base is read, and recorded as the policy probed)
+    other = EXP / "results" / "pretrain_gpu_h100_both_rsi" / "policy.msgpack"
     r = _script("correction_probe.py", "--tiny", "--from-json", out / "correction_probe.json", "--final-cap", "0",
-                "--out-dir", tmp_path / "cp0")
+                "--base", other, "--out-dir", tmp_path / "cp0")
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res0 = json.loads((tmp_path / "cp0" / "correction_probe.json").read_text())
     assert res0["mean_delta"] == res["mean_delta"] and res0["final_cap"] == 0.0
+    assert res["policy"].endswith("random_rsi/policy.msgpack") and res0["policy"].endswith("both_rsi/policy.msgpack")
     assert all(s["force"]["mean"] == 0.0 for s in res0["results"].values())
     (tmp_path / "junk.json").write_text("{}")
     for bad in (["--scale", "0"], ["--population", "3"], ["--run", str(tmp_path)], ["--final-cap", "-1"],
+                ["--base", str(tmp_path / "none.msgpack")],
                 ["--from-json", str(tmp_path / "junk.json")],
                 ["--from-json", str(out / "correction_probe.json"), "--basis", "phase"]):
         r = _script("correction_probe.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
