@@ -21,10 +21,12 @@ from .env.rewards import TERMS
 
 def eval_env_config(cfg: EnvConfig, steps: int, perturb_mode: str | None = None,
                     gait_split: str | None = None, dr: bool | None = None) -> EnvConfig:
-    """The env config for evaluation: no curriculum (episode length, feedback force cap), a fixed
-    episode length, the clip at its own rate and heading (unless the agent commands them),
-    chosen perturbation."""
-    ep = dataclasses.replace(cfg.episode, curriculum=False, max_steps=steps)
+    """The env config for evaluation: no curriculum (episode length, feedback force cap, the
+    reference range ramp), a fixed episode length, the clip at its own rate and heading (unless
+    the agent commands them), chosen perturbation. The range ramp goes too because it scales the
+    rate and yaw range by the env's own step count, which starts at 0 in an evaluation: left on,
+    an evaluation asking for a turning reference would get a straight one."""
+    ep = dataclasses.replace(cfg.episode, curriculum=False, max_steps=steps, reference_range_env_steps=0)
     if not ep.reference_command:  # commanded, the ranges are the command's (episodes start at 1, 0)
         ep = dataclasses.replace(ep, reference_rate=(1.0, 1.0), reference_yaw_rate=(0.0, 0.0))
     pert = dataclasses.replace(cfg.perturb, feedback_cap_env_steps=0)

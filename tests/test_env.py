@@ -636,6 +636,13 @@ def test_reference_range_curriculum_grows_from_the_clip_to_the_ranges():
     np.testing.assert_allclose(r_end, r_full, rtol=1e-6)
     np.testing.assert_allclose(y_end, y_full, rtol=1e-6)
     assert EpisodeConfig(reference_range_env_steps=-1).validate() is not None
+    # an evaluation of a ramped run (step count 0) asking for a turning reference gets that turn
+    import dataclasses
+
+    from mjx_guidedog.evaluation import eval_env_config
+    ev = eval_env_config(cur.cfg, 100)
+    ev = dataclasses.replace(ev, episode=dataclasses.replace(ev.episode, reference_yaw_rate=(0.3, 0.3)))
+    np.testing.assert_allclose(draws(GuideDogEnv(ev, num_envs=10), 0)[1], 0.3, rtol=1e-6)
 
 
 def test_feedback_cap_curriculum_schedule():
