@@ -35,7 +35,9 @@ acting intent); "constant, intent-blind" (one delta for every intent: the mean o
 what a residual that cannot tell the intents apart could do at best with a constant); and
 "twists mirrored" (each twist gets the mirror image of the other twist's delta: left and right legs
 swapped, hip abduction negated, and for the phase basis half a stride later, the pace gait's
-left-right shift): whether the authority found for one turn direction exists for the other.
+left-right shift): whether the authority found for one turn direction exists for the other; and
+"the base's mirror image" (M pi(M s), no correction): in a symmetric env its twist rows are the
+base's swapped, so where they are not, the asymmetry is the env's, not the gait's.
 
 Outputs in OUT_DIR: correction_probe.md (command, machine, device, wall time, tables),
 correction_probe.png (search progress per intent; the final per-intent motion; the deltas per
@@ -242,6 +244,26 @@ def search(a, env, pol, log):
     return mean, history
 
 
+class MirrorImage:
+    """The base's mirror-image policy M_a pi(M_o s), no correction (mjx_guidedog.mirror): in a
+    left-right symmetric env its twist-left row is the base's twist-right row and back, up to
+    episode noise; where they are not, the env (or its force) is not symmetric."""
+
+    def __init__(self, env, policy):
+        self.env, self.policy = env, policy
+
+    def init(self, num_envs):
+        return None
+
+    def act(self, carry, state, key):
+        from mjx_guidedog.mirror import mirrored_act
+
+        return mirrored_act(self.policy, state.obs)
+
+    def observe(self, carry, state):
+        return carry, state
+
+
 def final_eval(a, env_cfg, pol, mean):
     import jax
     import jax.numpy as jnp
@@ -262,7 +284,8 @@ def final_eval(a, env_cfg, pol, mean):
     ctrls = {"base": PolicyController(env, pol),
              f"{a.basis} per intent": OracleCorrection(env, pol, table(mean), a.scale),
              f"{a.basis}, intent-blind": OracleCorrection(env, pol, table(blind), a.scale),
-             f"{a.basis}, twists mirrored": OracleCorrection(env, pol, table(mirrored), a.scale)}
+             f"{a.basis}, twists mirrored": OracleCorrection(env, pol, table(mirrored), a.scale),
+             "the base's mirror image": MirrorImage(env, pol)}
     out = {}
     for label, ctrl in ctrls.items():  # the same episodes (key) for every controller
         per = jax.device_get(follow_eval.make_follow_eval(env, ctrl, a.episodes, a.steps)(jax.random.PRNGKey(a.seed)))

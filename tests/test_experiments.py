@@ -341,7 +341,8 @@ def test_correction_probe_tiny(tmp_path):
     assert checked > 0
     md = (out / "correction_probe.md").read_text()
     assert "Command: `python experiments/correction_probe.py --tiny" in md and _png_ok(out / "correction_probe.png")
-    assert [r_[0] for r_ in _rows(md)[1:4]] == ["base", "constant per intent", "constant, intent-blind"]
+    assert [r_[0] for r_ in _rows(md)[1:6]] == ["base", "constant per intent", "constant, intent-blind",
+                                                "constant, twists mirrored", "the base's mirror image"]
     # the same deltas evaluated again with no force: nothing at the handle, the deltas kept
     # (on another base: --base is read, and recorded as the policy probed)
     other = EXP / "results" / "pretrain_gpu_h100_both_rsi" / "policy.msgpack"
