@@ -662,3 +662,33 @@ def test_feedback_cap_curriculum_schedule():
     assert eval_env_config(EnvConfig(perturb=pert), 100).perturb.feedback_cap_env_steps == 0  # full cap in evaluation
     assert PerturbConfig(feedback_cap_start_n=40.0, feedback_cap_env_steps=10).validate() is not None
     assert PerturbConfig(feedback_force_n=(1.0, 4.0)).validate() is None  # the curriculum off: start unchecked
+
+
+def test_anchor_phase_moves_the_re_anchoring_to_that_phase_of_the_cycle():
+    """episode.anchor_phase: the reference is re-anchored to the robot (anchor.cycle steps up, the
+    anchor's x, y become the robot's) when the clip's phase passes that fraction of its cycle, not
+    at the wrap; 0 is the wrap itself."""
+    import dataclasses
+
+    from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog import config as config_lib
+
+    for phase in (0.0, 0.5):
+        env = GuideDogEnv(EnvConfig(episode=dataclasses.replace(EpisodeConfig(), anchor_phase=phase)))
+        step = jax.jit(env.step)
+        s = jax.jit(lambda k: env.reset(k, start_phase=0.05))(jax.random.PRNGKey(0))
+        wraps = []
+        for _ in range(30):  # 1 s: more than a cycle (0.633 s)
+            ex = s.info["env"]
+            s = step(s, _replay_action(env, s))
+            assert not float(s.done)
+            if int(s.info["env"].anchor.cycle) > int(ex.anchor.cycle):
+                t = float(env.clip_time(s.info["env"], s.info["steps"]))
+                wraps.append((t / env.clip_duration) % 1.0)
+                np.testing.assert_allclose(s.info["env"].anchor.robot_xy, s.pipeline_state.qpos[:2], atol=1e-6)
+        assert wraps, f"no re-anchoring in 30 steps at anchor_phase {phase}"
+        dt_phase = env.ctrl_dt / env.clip_duration  # one control step, as a fraction of the cycle
+        assert all(0.0 <= (w - phase) % 1.0 < dt_phase + 1e-6 for w in wraps), (phase, wraps)
+    with pytest.raises(GuidedogInputError, match="anchor_phase must be in"):
+        config_lib.override(EnvConfig(), ["episode.anchor_phase=1"])

@@ -111,6 +111,11 @@ class EpisodeConfig:
     curriculum_env_steps: int = 2_000_000
     warmup_s: float = 0.3  # s of PD on the default pose before the episode (settled once, see env)
     start_phase_max_s: float = 0.3  # reference start phase ~ U(0, this) s
+    # Where in the clip's cycle (fraction, [0, 1)) the reference is re-anchored to the robot (x, y,
+    # heading). 0: at each cycle wrap, as always. The pace clip's mirror image is the clip half a
+    # cycle later, so re-anchoring at 0.5 is the mirror image of re-anchoring at 0: a diagnostic
+    # for left-right asymmetries that come from the anchor (experiments/twist_symmetry.py).
+    anchor_phase: float = 0.0
     # Reference state initialisation (MI/DeepMimic): with this probability an episode starts in the
     # reference pose and velocities at its start phase instead of the settled default pose. FT's
     # pre-training uses 0 (always the default pose); raising it speeds up imitation learning.
@@ -167,6 +172,8 @@ class EpisodeConfig:
             return "episode.max_steps and episode.curriculum_start must be >= 1"
         if self.start_phase_max_s < 0:
             return "episode.start_phase_max_s must be >= 0"
+        if not 0.0 <= self.anchor_phase < 1.0:
+            return "episode.anchor_phase must be in [0, 1) (a fraction of the clip's cycle)"
         if not 0.0 <= self.reference_init_prob <= 1.0:
             return "episode.reference_init_prob must be in [0, 1]"
         if not 0.0 < self.reference_rate[0] <= self.reference_rate[1]:

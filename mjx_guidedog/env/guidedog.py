@@ -259,9 +259,14 @@ class GuideDogEnv(Env):
         t_ref0 + steps x ctrl_dt)."""
         return ex.t_ref0 + steps * self.ctrl_dt * ex.ref_rate
 
+    def _anchor_cycle(self, t_clip) -> jax.Array:
+        """Index of the anchor period t_clip is in: it changes (re-anchoring the reference) each
+        time the clip's phase passes episode.anchor_phase (0: at each cycle wrap)."""
+        return jnp.floor(t_clip / self.clip_duration - self.cfg.episode.anchor_phase).astype(jnp.int32)
+
     def _anchor(self, qpos, t_clip) -> Anchor:
         f = motion.frame_at(self.clip, t_clip)
-        cycle = jnp.floor(t_clip / self.clip_duration).astype(jnp.int32)
+        cycle = self._anchor_cycle(t_clip)
         return Anchor(robot_xy=qpos[0:2], clip_xy=f.root_pos[:2],
                       dyaw=Q.yaw(qpos[3:7]) - Q.yaw(f.root_quat), cycle=cycle,
                       clip_t=jnp.asarray(t_clip, jnp.float32))
@@ -450,7 +455,7 @@ class GuideDogEnv(Env):
         # 4. reference, re-anchored at each cycle wrap
         steps = state.info["steps"] + 1
         t_clip = self.clip_time(ex, steps)
-        cycle = jnp.floor(t_clip / self.clip_duration).astype(jnp.int32)
+        cycle = self._anchor_cycle(t_clip)
         new_anchor = self._anchor(qpos, t_clip)
         hold = self.cfg.episode.hold_heading_max_rad
         if hold > 0:  # static: keep up to `hold` rad of the heading error (config)
