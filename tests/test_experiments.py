@@ -362,6 +362,26 @@ def test_correction_probe_tiny(tmp_path):
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
 
+def test_twist_symmetry_tiny(tmp_path):
+    """Eight rows (four force models x base / mirror image) in the same episodes; the standing robot
+    under the constant twist turns equal and opposite ways (the model is symmetric); bad flags are
+    refused before anything is written."""
+    out = tmp_path / "ts"
+    r = _script("twist_symmetry.py", "--tiny", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((out / "twist_symmetry.json").read_text())
+    assert [(x["force"], x["policy"]) for x in res["rows"][:2]] == [("reactive, arm 0.5 s", "base"),
+                                                                      ("reactive, arm 0.5 s", "mirror image")]
+    assert len(res["rows"]) == 8 and all(0.0 <= x["fell_rate"] <= 1.0 for x in res["rows"])
+    left, right = res["standing_yaw"]["twist_left"], res["standing_yaw"]["twist_right"]
+    assert left < -1e-3 and right == pytest.approx(-left, rel=0.1)  # the handle is behind the COM: turns away
+    md = (out / "twist_symmetry.md").read_text()
+    assert "Command: `python experiments/twist_symmetry.py --tiny" in md and len(_rows(md)) == 9
+    for bad in (["--episodes", "3"], ["--policy", str(tmp_path / "none.msgpack")], ["--run", str(tmp_path)]):
+        r = _script("twist_symmetry.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
+        assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
+
+
 def test_correction_probe_mirror():
     """mirror() swaps the left and right legs, negates the hip abduction and the phase terms, and
     is its own inverse."""

@@ -1,0 +1,183 @@
+"""Is the twist left / twist right difference the gait's or the env's?
+
+    python experiments/twist_symmetry.py [--policy PATH] [--run RESIDUAL_RUN] [--episodes 200]
+        [--steps 165] [--anchor-phase 0] [--models follow arm0 constant3 constant0] [--seed 0]
+        [--out-dir DIR] [--tiny]
+
+The correction probe (results/correction_probe) finds twist left and twist right unequal on every
+base, even on one whose gait is symmetric (results/pretrain_gpu_h200_mirror_yaw). In a left-right
+symmetric env, the base's mirror image M_a pi(M_o s) (mjx_guidedog/mirror.py) under a twist left
+does what the base does under a twist right, mirrored. So its twist rows are the base's swapped,
+up to episode noise. This script runs both policies through the follow evaluation's episodes
+(mjx_guidedog/follow_eval.py: 1 s of walking, then 4 s of one feedback intent, DR off,
+deterministic). The env is the residual run's (`--run`, as experiments/correction_probe.py reads
+it), in four force models:
+
+  reactive, arm 0.5 s   the follow evaluation itself (the person's arm filter of the run)
+  reactive, arm 0       the spring-damper hand with no arm filter
+  constant 3 N          a fixed 3 N force along the intent's direction, in the robot's heading frame
+  constant 0 N          the same episodes with no force: the policy's own drift per episode group
+
+(`--models`: follow, arm0, constant3, constant0; default all.) `--anchor-phase P` re-anchors the
+reference at phase P of the clip's cycle instead of at its wrap (episode.anchor_phase). The clip's
+mirror image is the clip half a cycle later, so a difference that comes from where the anchor
+sits swaps sides at P = 0.5.
+
+It also runs a standing robot (action 0, the default pose; at least 64 episodes) under a constant
+3 N twist. There the
+yaw after 4 s under twist left should be minus that under twist right: the model itself is
+symmetric (the trunk's COM is 2 mm off-centre).
+
+Per row: the episodes that ended early, and for each intent the motion along the command (twist:
+rad of heading change the way the hand pulls, > 0 = followed). Outputs in OUT_DIR:
+twist_symmetry.md (command, machine, device, wall time, table), twist_symmetry.json. --tiny (CI,
+CPU): 8 episodes x 60 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import paper_tables as pt  # noqa: E402
+
+FULL = {"episodes": 200, "steps": 165, "out_dir": pt.HERE / "results" / "twist_symmetry"}
+TINY = {"episodes": 8, "steps": 60, "out_dir": Path("runs") / "twist_symmetry_tiny"}
+INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")
+MODELS = ("follow", "arm0", "constant3", "constant0")
+
+
+def parse_args(argv=None):
+    import correction_probe
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    p.add_argument("--tiny", action="store_true", help="CPU-sized CI version")
+    p.add_argument("--policy", type=Path, default=pt.HERE / "results" / "pretrain_gpu_h200_mirror_yaw" / "policy.msgpack",
+                   help="the base policy.msgpack (default: the symmetric H200 base)")
+    p.add_argument("--run", type=Path, default=correction_probe.RUN,
+                   help="a --stage residual run directory whose env the episodes use")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per row (about a quarter per intent)")
+    p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
+    p.add_argument("--anchor-phase", type=float, default=0.0,
+                   help="episode.anchor_phase: where in the cycle the reference is re-anchored ([0, 1))")
+    p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="force models to run")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out-dir", type=Path, default=None)
+    a = p.parse_args(argv)
+    pt.fill_unset(a, TINY if a.tiny else FULL)
+    if not a.policy.is_file():
+        p.error(f"--policy: {a.policy} is not a file")
+    if not (a.run / "config.json").is_file():
+        p.error(f"--run: {a.run} has no config.json (a --stage residual run directory)")
+    if not 0.0 <= a.anchor_phase < 1.0:
+        p.error("--anchor-phase must be in [0, 1) (a fraction of the clip's cycle)")
+    if a.episodes < 4:
+        p.error("--episodes must be >= 4")
+    if a.steps < 40:
+        p.error("--steps must be >= 40 (the feedback begins after 1 s = 30 steps)")
+    return a
+
+
+def variants(follow_cfg):
+    """{model: (row name, env config)} of the four force models (see the module doc)."""
+    pert = follow_cfg.perturb
+    const = lambda n: dataclasses.replace(follow_cfg, perturb=dataclasses.replace(
+        pert, feedback_model="constant", feedback_force_n=(n, n)))
+    return {"follow": ("reactive, arm %g s" % pert.feedback_arm_tau_s, follow_cfg),
+            "arm0": ("reactive, arm 0", dataclasses.replace(follow_cfg, perturb=dataclasses.replace(
+                pert, feedback_arm_tau_s=0.0))),
+            "constant3": ("constant 3 N", const(3.0)), "constant0": ("constant 0 N", const(0.0))}
+
+
+def standing_yaw(follow_cfg, episodes: int, steps: int, seed: int) -> dict:
+    """Mean heading change (rad) over the run of a robot holding action 0 under a constant 3 N
+    twist, per twist intent."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mjx_guidedog import quat as Q
+    from mjx_guidedog.env import GuideDogEnv
+
+    cfg = variants(follow_cfg)["constant3"][1]
+    episodes = max(episodes, 64)  # cheap (no policy): enough episodes for both twists
+    env = GuideDogEnv(cfg, num_envs=episodes)
+
+    @jax.jit
+    def run(key):
+        st = jax.vmap(env.reset)(jax.random.split(key, episodes))
+        yaw0 = jax.vmap(Q.yaw)(st.pipeline_state.qpos[:, 3:7])
+        st, _ = jax.lax.scan(lambda s, _: (jax.vmap(env.step)(s, jnp.zeros((episodes, 12))), None), st, None, steps - 1)
+        return (jax.vmap(Q.yaw)(st.pipeline_state.qpos[:, 3:7]) - yaw0, st.info["env"].perturb.feedback.intent)
+
+    dyaw, intent = (np.asarray(x) for x in jax.device_get(run(jax.random.PRNGKey(seed))))
+    return {name: (float(dyaw[intent == i].mean()) if (intent == i).any() else None)
+            for i, name in enumerate(INTENTS) if name.startswith("twist")}
+
+
+def main(argv=None) -> int:
+    t0 = time.time()
+    a = parse_args(argv)
+    from types import SimpleNamespace
+
+    import jax
+
+    import correction_probe
+    import follow_compare
+    from mjx_guidedog import follow_eval, policy as policy_lib
+    from mjx_guidedog.controllers import PolicyController
+    from mjx_guidedog.env import GuideDogEnv
+
+    machine, device = pt.machine_description(), pt.jax_description()
+    _, env_cfg, _ = follow_compare.controllers(SimpleNamespace(finetune=None, residual=a.run, arm_tau=None))
+    pol = policy_lib.load(a.policy)
+    follow_cfg = follow_eval.follow_env_config(env_cfg, a.steps)
+    follow_cfg = dataclasses.replace(follow_cfg, episode=dataclasses.replace(follow_cfg.episode,
+                                                                             anchor_phase=a.anchor_phase))
+    rows = []
+    models = variants(follow_cfg)
+    for force, cfg in (models[m] for m in a.models):
+        env = GuideDogEnv(cfg, num_envs=a.episodes)
+        for who, ctrl in (("base", PolicyController(env, pol)), ("mirror image", correction_probe.MirrorImage(env, pol))):
+            per = jax.device_get(follow_eval.make_follow_eval(env, ctrl, a.episodes, a.steps)(jax.random.PRNGKey(a.seed)))
+            s = follow_eval.follow_summary(per, a.steps)
+            rows.append({"force": force, "policy": who, "fell_rate": s["fell_rate"],
+                         **{n: s[f"{n}_along"] for n in INTENTS}})
+            print(f"{force} / {who}: " + ", ".join(f"{n} {rows[-1][n]:+.3f}" for n in INTENTS), flush=True)
+    standing = standing_yaw(follow_cfg, a.episodes, a.steps, a.seed)
+    wall = time.time() - t0
+    num = lambda x: "n/a" if x is None or x != x else f"{x:+.3f}"
+    lines = ["# Twist left against twist right: the base and its mirror image in the same episodes", "",
+             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             f"Policy `{pt.repo_path(a.policy)}`; env of `{pt.repo_path(a.run)}` (follow evaluation: 1 s walking, "
+             f"then 4 s of one intent; DR off; reference re-anchored at phase {a.anchor_phase:g} of its cycle; {a.episodes} episodes of {a.steps} steps per row, seed {a.seed}, the same "
+             "episodes in every row). In a symmetric env the mirror image's twist-left column equals the base's "
+             "twist-right column and back (experiments/twist_symmetry.py).", "",
+             "| force model | policy | ended early | " + " | ".join(n.replace("_", " ") for n in INTENTS) + " |",
+             "|---|---|---|" + "---|" * len(INTENTS)]
+    for r in rows:
+        lines.append(f"| {r['force']} | {r['policy']} | {r['fell_rate']:.2f} | "
+                     + " | ".join(num(r[n]) for n in INTENTS) + " |")
+    lines += ["", "Along the command: pull / push in m/s of velocity change the way the hand moves (0 for the constant "
+              "model, which has no hand), twist in rad of heading change the way the hand pulls (> 0 = followed).", "",
+              f"Standing robot (action 0) under a constant 3 N twist, heading change over the episode: twist left "
+              f"{num(standing['twist_left'])} rad, twist right {num(standing['twist_right'])} rad "
+              "(a symmetric model: equal and opposite).", ""]
+    a.out_dir.mkdir(parents=True, exist_ok=True)
+    (a.out_dir / "twist_symmetry.md").write_text("\n".join(lines))
+    (a.out_dir / "twist_symmetry.json").write_text(json.dumps(
+        {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
+         "policy": pt.repo_path(a.policy), "run": pt.repo_path(a.run), "episodes": a.episodes, "steps": a.steps,
+         "seed": a.seed, "anchor_phase": a.anchor_phase, "models": a.models, "rows": rows, "standing_yaw": standing}, indent=2))
+    print(f"wrote {a.out_dir / 'twist_symmetry.md'} ({wall:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
