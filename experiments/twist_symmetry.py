@@ -24,9 +24,8 @@ mirror image is the clip half a cycle later, so a difference that comes from whe
 sits swaps sides at P = 0.5.
 
 It also runs a standing robot (action 0, the default pose; at least 64 episodes) under a constant
-3 N twist. There the
-yaw after 4 s under twist left should be minus that under twist right: the model itself is
-symmetric (the trunk's COM is 2 mm off-centre).
+3 N twist. There the yaw after 4 s under twist left should be minus that under twist right: the
+model itself is symmetric (the trunk's COM is 2 mm off-centre).
 
 Per row: the episodes that ended early, and for each intent the motion along the command (twist:
 rad of heading change the way the hand pulls, > 0 = followed). Outputs in OUT_DIR:
