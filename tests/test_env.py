@@ -231,6 +231,31 @@ def test_feedback_intents_and_reference_torque():
     assert int(p.label(ps)) == 1 and np.asarray(p.command(ps)).sum() == 1
 
 
+def test_feedback_intent_subset_pairs_episodes():
+    """perturb.feedback_intents: a one-intent subset always draws that intent, with the same
+    magnitude and timing as the other one-intent subset under the same keys (paired episodes);
+    the default draws as before; a bad subset is refused."""
+    from mjx_guidedog.env.config import PerturbConfig
+
+    def run(**kw):
+        cfg = PerturbConfig(mode="feedback", feedback_off_s=(0.1, 0.3), feedback_on_s=(0.2, 0.5), **kw)
+        p = perturbations.Perturber(cfg, 0.1, None, 0.0, np.zeros(3), [1])
+        step = jax.jit(lambda ps, k: p.step(ps, k, jnp.zeros(12), jnp.asarray(0.26)))
+        ps, out = p.init(jax.random.PRNGKey(0), jnp.zeros(12), jnp.asarray(0.26)), []
+        for i in range(200):
+            ps = step(ps, jax.random.PRNGKey(10 + i))
+            out.append((int(ps.feedback.intent), bool(ps.feedback.interval.active), float(ps.feedback.magnitude)))
+        return out
+
+    default, left, right = run(), run(feedback_intents=(2,)), run(feedback_intents=(3,))
+    assert {i for i, on, _ in default if on} == {0, 1, 2, 3}
+    assert {i for i, on, _ in left if on} == {2} and {i for i, on, _ in right if on} == {3}
+    assert [x[1:] for x in left] == [x[1:] for x in right] == [x[1:] for x in default]
+    assert {i for i, on, _ in run(feedback_intents=(0, 3)) if on} == {0, 3}
+    for bad in ((), (2, 2), (4,)):
+        assert "feedback_intents" in PerturbConfig(feedback_intents=bad).validate()
+
+
 def test_harness_force_gives_the_expected_trunk_torque(plain_env):
     """A force at the handle site equals, in generalised forces, MuJoCo's own mj_applyFT at that
     point; the torque about the trunk is (p_handle - com) x F."""

@@ -213,6 +213,10 @@ class PerturbConfig:
     # the robot). Magnitude ~ U(feedback_force_n) N with a `feedback_ramp_s` s linear ramp.
     feedback_force_n: tuple[float, float] = (10.0, 30.0)
     feedback_ramp_s: float = 0.3
+    # The intents an interval draws from, uniformly (ids as above: 0 pull back, 1 push forward,
+    # 2 twist left, 3 twist right). A subset pairs episodes: the same seed with (2,) and then (3,)
+    # gives the same episodes under either twist (experiments/twist_symmetry.py --phase-profile).
+    feedback_intents: tuple[int, ...] = (0, 1, 2, 3)
     # "constant": the force above, whatever the robot does. "reactive" (the fine-tuning stages): the
     # person's hand is a point that, from the onset, moves with the robot's velocity at onset plus
     # the intent's change (slow down by feedback_slow_mps, speed up by feedback_fast_mps, step
@@ -255,6 +259,9 @@ class PerturbConfig:
             return "perturb.gait_gain_scale must be >= 0"
         if self.feedback_arm_tau_s < 0:
             return "perturb.feedback_arm_tau_s must be >= 0 (s; 0 = off)"
+        fi = self.feedback_intents
+        if not fi or len(set(fi)) != len(fi) or not all(i in (0, 1, 2, 3) for i in fi):
+            return "perturb.feedback_intents must be distinct intent ids from 0-3 (at least one)"
         if self.feedback_cap_env_steps < 0 or (self.feedback_cap_env_steps > 0 and not
                                                0 <= self.feedback_cap_start_n <= self.feedback_force_n[1]):
             return "perturb.feedback_cap_env_steps must be >= 0, and with it 0 <= feedback_cap_start_n <= feedback_force_n[1]"

@@ -195,7 +195,11 @@ class Perturber:
         fb = ps.feedback
         fiv, fstart = interval_step(fb.interval, k[7], c.feedback_on_s, c.feedback_off_s, dt, self.feedback_on)
         ki, km = jax.random.split(jax.random.fold_in(k[7], 1))
-        intent = jnp.where(fstart, jax.random.randint(ki, (), 0, NUM_INTENTS), fb.intent)
+        intents = tuple(c.feedback_intents)
+        drawn = jax.random.randint(ki, (), 0, len(intents))
+        if intents != tuple(range(NUM_INTENTS)):  # static: the default draws exactly as before
+            drawn = jnp.asarray(intents, jnp.int32)[drawn]
+        intent = jnp.where(fstart, drawn, fb.intent)
         magn = jnp.where(fstart, jax.random.uniform(km, (), minval=c.feedback_force_n[0],
                                                    maxval=c.feedback_force_n[1]), fb.magnitude)
         tracking = ~fb.interval.active
