@@ -1,8 +1,8 @@
 """Is the twist left / twist right difference the gait's or the env's?
 
     python experiments/twist_symmetry.py [--policy PATH] [--run RESIDUAL_RUN] [--episodes 200]
-        [--steps 165] [--anchor-phase 0] [--models follow arm0 constant3 constant0] [--seed 0]
-        [--out-dir DIR] [--tiny]
+        [--steps 165] [--anchor-phase 0] [--anchors-per-cycle 1] [--models follow arm0 constant3 constant0] [--seed 0]
+        [--phase-profile] [--out-dir DIR] [--tiny]
 
 The correction probe (results/correction_probe) finds twist left and twist right unequal on every
 base, even on one whose gait is symmetric (results/pretrain_gpu_h200_mirror_yaw). In a left-right
@@ -31,6 +31,17 @@ Per row: the episodes that ended early, and for each intent the motion along the
 rad of heading change the way the hand pulls, > 0 = followed). Outputs in OUT_DIR:
 twist_symmetry.md (command, machine, device, wall time, table), twist_symmetry.json. --tiny (CI,
 CPU): 8 episodes x 60 steps.
+
+--phase-profile (instead of the rows above): paired episodes over the whole stride. The start
+phase is drawn over the whole cycle (episode.start_phase_max_s = the clip's 0.633 s), and the same
+episodes run three times (perturb.feedback_intents): all twist left at 3 N, all twist right at
+3 N, and with no force. Per episode the force's share is the heading change the way the hand
+pulls minus the no-force episode's, and the onset phase is the clip phase 1 s in, when the force
+begins. In a left-right symmetric closed loop the share of twist left at onset phase p equals
+that of twist right at p + 0.5 (the pace clip's mirror image is itself half a cycle later), so
+over a uniform phase the two mean shares are equal. Per policy (base, mirror image): the mean
+shares with their standard errors, the paired difference, and the shares in 8 onset-phase bins.
+Outputs: phase_profile.md, phase_profile.json, phase_profile.png (share vs onset phase).
 """
 
 from __future__ import annotations
@@ -65,17 +76,24 @@ def parse_args(argv=None):
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
     p.add_argument("--anchor-phase", type=float, default=0.0,
                    help="episode.anchor_phase: where in the cycle the reference is re-anchored ([0, 1))")
+    p.add_argument("--anchors-per-cycle", type=int, default=1,
+                   help="episode.anchors_per_cycle: re-anchorings per cycle, from --anchor-phase (2: a mirror-symmetric set)")
     p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="force models to run")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--phase-profile", action="store_true",
+                   help="paired twist left / right / no-force episodes over the whole stride (see below)")
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
-    pt.fill_unset(a, TINY if a.tiny else FULL)
+    full = dict(FULL, out_dir=FULL["out_dir"] / "phase_profile") if a.phase_profile else FULL
+    pt.fill_unset(a, TINY if a.tiny else full)
     if not a.policy.is_file():
         p.error(f"--policy: {a.policy} is not a file")
     if not (a.run / "config.json").is_file():
         p.error(f"--run: {a.run} has no config.json (a --stage residual run directory)")
     if not 0.0 <= a.anchor_phase < 1.0:
         p.error("--anchor-phase must be in [0, 1) (a fraction of the clip's cycle)")
+    if a.anchors_per_cycle < 1:
+        p.error("--anchors-per-cycle must be >= 1")
     if a.episodes < 4:
         p.error("--episodes must be >= 4")
     if a.steps < 40:
@@ -119,6 +137,126 @@ def standing_yaw(follow_cfg, episodes: int, steps: int, seed: int) -> dict:
     return {name: (float(dyaw[intent == i].mean()) if (intent == i).any() else None)
             for i, name in enumerate(INTENTS) if name.startswith("twist")}
 
+BINS = 8  # onset-phase bins of the profile
+
+
+def phase_profile(follow_cfg, pol, episodes: int, steps: int, seed: int) -> dict:
+    """Paired twist left / twist right / no-force episodes from start phases over the whole cycle
+    (module doc, --phase-profile). Returns per policy the per-episode onset phase and shares."""
+    import jax
+    import numpy as np
+
+    import correction_probe
+    from mjx_guidedog import follow_eval
+    from mjx_guidedog.controllers import PolicyController
+    from mjx_guidedog.env import GuideDogEnv
+    from mjx_guidedog.env.perturbations import TWIST_LEFT, TWIST_RIGHT
+
+    const = variants(follow_cfg)["constant3"][1]
+    cycle = GuideDogEnv(const, num_envs=1).clip_duration
+    base = dataclasses.replace(const, episode=dataclasses.replace(const.episode, start_phase_max_s=cycle))
+    runs = {"twist_left": (TWIST_LEFT, 3.0), "twist_right": (TWIST_RIGHT, 3.0), "none": (TWIST_LEFT, 0.0)}
+    key = jax.random.PRNGKey(seed)
+    out = {}
+    for who in ("base", "mirror image"):
+        along, alive = {}, None
+        for name, (intent, force) in runs.items():
+            cfg = dataclasses.replace(base, perturb=dataclasses.replace(
+                base.perturb, feedback_intents=(intent,), feedback_force_n=(force, force)))
+            env = GuideDogEnv(cfg, num_envs=episodes)
+            ctrl = PolicyController(env, pol) if who == "base" else correction_probe.MirrorImage(env, pol)
+            per = jax.device_get(follow_eval.make_follow_eval(env, ctrl, episodes, steps)(key))
+            along[name] = np.asarray(per["along_command"], np.float64)
+            ok = (np.asarray(per["episode_length"]) >= steps) & (np.asarray(per["feedback_steps"]) > 0)
+            alive = ok if alive is None else alive & ok
+        # the episodes' clip time at reset (make_follow_eval resets with the first half of the key)
+        t0 = np.asarray(jax.device_get(jax.vmap(env.reset)(jax.random.split(jax.random.split(key)[0], episodes))
+                                       .info["env"].t_ref0), np.float64)
+        onset = (t0 + follow_cfg.perturb.feedback_off_s[0]) / cycle % 1.0
+        # "none" ran with the twist-left sign (+ = heading turned left), so it is the left drift
+        out[who] = {"onset_phase": onset[alive].tolist(),
+                    "share_left": (along["twist_left"] - along["none"])[alive].tolist(),
+                    "share_right": (along["twist_right"] + along["none"])[alive].tolist(),
+                    "episodes": episodes, "kept": int(alive.sum())}
+        print(f"phase profile / {who}: {out[who]['kept']} of {episodes} episodes kept", flush=True)
+    return out
+
+
+def profile_stats(r: dict) -> dict:
+    """Mean shares with standard errors, the paired difference, and the 8-bin profile."""
+    import numpy as np
+
+    ph, L, R = (np.asarray(r[k]) for k in ("onset_phase", "share_left", "share_right"))
+    se = lambda x: float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+    mean = lambda x: float(x.mean()) if len(x) else float("nan")
+    b = np.minimum((ph * BINS).astype(int), BINS - 1)
+    bins = [{"phase": [i / BINS, (i + 1) / BINS], "n": int((b == i).sum()), "left": mean(L[b == i]),
+             "right": mean(R[b == i])} for i in range(BINS)]
+    return {"n": int(len(L)), "left": mean(L), "left_se": se(L), "right": mean(R), "right_se": se(R),
+            "diff": mean(L - R), "diff_se": se(L - R), "bins": bins}
+
+
+def plot_profile(res: dict, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(1, len(res), figsize=(6 * len(res), 4), sharey=True, squeeze=False)
+    for ax, (who, r) in zip(axes[0], res.items()):
+        st = profile_stats(r)
+        mids = (np.arange(BINS) + 0.5) / BINS
+        ax.scatter(r["onset_phase"], r["share_left"], s=6, alpha=0.3, color="tab:blue")
+        ax.scatter(r["onset_phase"], r["share_right"], s=6, alpha=0.3, color="tab:red")
+        ax.plot(mids, [x["left"] for x in st["bins"]], "o-", color="tab:blue", label="twist left")
+        ax.plot(mids, [x["right"] for x in st["bins"]], "s-", color="tab:red", label="twist right")
+        ax.plot((mids + 0.5) % 1.0, [x["right"] for x in st["bins"]], "s--", color="tab:red", alpha=0.5,
+                label="twist right, shifted half a cycle (= left if symmetric)")
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set(title=f"{who}: mean left {st['left']:+.3f}, right {st['right']:+.3f} rad", xlabel="onset phase (cycles)")
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("force's share of the heading change, the way the hand pulls (rad)")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def write_profile(a, res: dict, follow_cfg, wall: float, machine: str, device: str) -> None:
+    num = lambda x: "n/a" if x != x else f"{x:+.3f}"
+    lines = ["# Twist left against twist right in paired episodes over the whole stride", "",
+             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             f"Policy `{pt.repo_path(a.policy)}`; env of `{pt.repo_path(a.run)}` (constant 3 N twist from 1 s for "
+             f"{(a.steps - 30) / 30:.1f} s, DR off, start phase uniform over the cycle, reference re-anchored at phase "
+             f"{a.anchor_phase:g}{' + k/%d' % a.anchors_per_cycle if a.anchors_per_cycle > 1 else ''}); {a.episodes} episodes of {a.steps} steps, seed {a.seed}, each run three times: "
+             "all twist left, all twist right, no force. Kept: the episodes up to the end in all three. Share = heading "
+             "change the way the hand pulls minus the no-force episode's (rad; > 0 = followed). Symmetric closed loop: "
+             "equal means, and left at phase p = right at p + 0.5.", "",
+             "| policy | episodes kept | share, twist left | share, twist right | left - right (paired) |",
+             "|---|---|---|---|---|"]
+    stats = {who: profile_stats(r) for who, r in res.items()}
+    for who, st in stats.items():
+        lines.append(f"| {who} | {st['n']} | {num(st['left'])} +- {st['left_se']:.3f} | {num(st['right'])} +- "
+                     f"{st['right_se']:.3f} | {num(st['diff'])} +- {st['diff_se']:.3f} |")
+    lines += ["", "(+- one standard error over the episodes.) By onset phase (cycles; the clip's right pair is in "
+              "stance for phase < 0.5):", "",
+              "| policy | onset phase | episodes | share, twist left | share, twist right | twist right half a cycle later |",
+              "|---|---|---|---|---|---|"]
+    for who, st in stats.items():
+        for i, x in enumerate(st["bins"]):
+            later = st["bins"][(i + BINS // 2) % BINS]["right"]
+            lines.append(f"| {who} | {x['phase'][0]:.3f}-{x['phase'][1]:.3f} | {x['n']} | {num(x['left'])} | "
+                         f"{num(x['right'])} | {num(later)} |")
+    lines += ["", "![share vs onset phase](phase_profile.png)", ""]
+    a.out_dir.mkdir(parents=True, exist_ok=True)
+    plot_profile(res, a.out_dir / "phase_profile.png")
+    (a.out_dir / "phase_profile.md").write_text("\n".join(lines))
+    (a.out_dir / "phase_profile.json").write_text(json.dumps(
+        {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
+         "policy": pt.repo_path(a.policy), "run": pt.repo_path(a.run), "episodes": a.episodes, "steps": a.steps,
+         "seed": a.seed, "anchor_phase": a.anchor_phase, "anchors_per_cycle": a.anchors_per_cycle, "stats": stats, "episodes_data": res}, indent=1))
+    print(f"wrote {a.out_dir / 'phase_profile.md'} ({wall:.0f} s)")
+
 
 def main(argv=None) -> int:
     t0 = time.time()
@@ -138,7 +276,12 @@ def main(argv=None) -> int:
     pol = policy_lib.load(a.policy)
     follow_cfg = follow_eval.follow_env_config(env_cfg, a.steps)
     follow_cfg = dataclasses.replace(follow_cfg, episode=dataclasses.replace(follow_cfg.episode,
-                                                                             anchor_phase=a.anchor_phase))
+                                                                             anchor_phase=a.anchor_phase,
+                                                                             anchors_per_cycle=a.anchors_per_cycle))
+    if a.phase_profile:
+        res = phase_profile(follow_cfg, pol, a.episodes, a.steps, a.seed)
+        write_profile(a, res, follow_cfg, time.time() - t0, machine, device)
+        return 0
     rows = []
     models = variants(follow_cfg)
     for force, cfg in (models[m] for m in a.models):
@@ -155,7 +298,7 @@ def main(argv=None) -> int:
     lines = ["# Twist left against twist right: the base and its mirror image in the same episodes", "",
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{pt.repo_path(a.policy)}`; env of `{pt.repo_path(a.run)}` (follow evaluation: 1 s walking, "
-             f"then 4 s of one intent; DR off; reference re-anchored at phase {a.anchor_phase:g} of its cycle; {a.episodes} episodes of {a.steps} steps per row, seed {a.seed}, the same "
+             f"then 4 s of one intent; DR off; reference re-anchored at phase {a.anchor_phase:g}{' + k/%d' % a.anchors_per_cycle if a.anchors_per_cycle > 1 else ''} of its cycle; {a.episodes} episodes of {a.steps} steps per row, seed {a.seed}, the same "
              "episodes in every row). In a symmetric env the mirror image's twist-left column equals the base's "
              "twist-right column and back (experiments/twist_symmetry.py).", "",
              "| force model | policy | ended early | " + " | ".join(n.replace("_", " ") for n in INTENTS) + " |",
@@ -173,7 +316,7 @@ def main(argv=None) -> int:
     (a.out_dir / "twist_symmetry.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
          "policy": pt.repo_path(a.policy), "run": pt.repo_path(a.run), "episodes": a.episodes, "steps": a.steps,
-         "seed": a.seed, "anchor_phase": a.anchor_phase, "models": a.models, "rows": rows, "standing_yaw": standing}, indent=2))
+         "seed": a.seed, "anchor_phase": a.anchor_phase, "anchors_per_cycle": a.anchors_per_cycle, "models": a.models, "rows": rows, "standing_yaw": standing}, indent=2))
     print(f"wrote {a.out_dir / 'twist_symmetry.md'} ({wall:.0f} s)")
     return 0
 

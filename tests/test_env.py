@@ -692,15 +692,16 @@ def test_feedback_cap_curriculum_schedule():
 def test_anchor_phase_moves_the_re_anchoring_to_that_phase_of_the_cycle():
     """episode.anchor_phase: the reference is re-anchored to the robot (anchor.cycle steps up, the
     anchor's x, y become the robot's) when the clip's phase passes that fraction of its cycle, not
-    at the wrap; 0 is the wrap itself."""
+    at the wrap; 0 is the wrap itself. episode.anchors_per_cycle 2: also half a cycle later."""
     import dataclasses
 
     from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
     from mjx_guidedog.errors import GuidedogInputError
     from mjx_guidedog import config as config_lib
 
-    for phase in (0.0, 0.5):
-        env = GuideDogEnv(EnvConfig(episode=dataclasses.replace(EpisodeConfig(), anchor_phase=phase)))
+    for phase, per_cycle in ((0.0, 1), (0.5, 1), (0.2, 2)):
+        env = GuideDogEnv(EnvConfig(episode=dataclasses.replace(EpisodeConfig(), anchor_phase=phase,
+                                                                anchors_per_cycle=per_cycle)))
         step = jax.jit(env.step)
         s = jax.jit(lambda k: env.reset(k, start_phase=0.05))(jax.random.PRNGKey(0))
         wraps = []
@@ -712,8 +713,12 @@ def test_anchor_phase_moves_the_re_anchoring_to_that_phase_of_the_cycle():
                 t = float(env.clip_time(s.info["env"], s.info["steps"]))
                 wraps.append((t / env.clip_duration) % 1.0)
                 np.testing.assert_allclose(s.info["env"].anchor.robot_xy, s.pipeline_state.qpos[:2], atol=1e-6)
-        assert wraps, f"no re-anchoring in 30 steps at anchor_phase {phase}"
+        assert len(wraps) >= per_cycle, f"too few re-anchorings in 30 steps at anchor_phase {phase}"
         dt_phase = env.ctrl_dt / env.clip_duration  # one control step, as a fraction of the cycle
-        assert all(0.0 <= (w - phase) % 1.0 < dt_phase + 1e-6 for w in wraps), (phase, wraps)
+        assert all(0.0 <= (w - phase) % (1.0 / per_cycle) < dt_phase + 1e-6 for w in wraps), (phase, wraps)
+        if per_cycle == 2:  # at both phase and phase + 0.5, not at one of them only
+            assert {int(((w - phase) % 1.0) * 2) for w in wraps} == {0, 1}, wraps
     with pytest.raises(GuidedogInputError, match="anchor_phase must be in"):
         config_lib.override(EnvConfig(), ["episode.anchor_phase=1"])
+    with pytest.raises(GuidedogInputError, match="anchors_per_cycle must be"):
+        config_lib.override(EnvConfig(), ["episode.anchors_per_cycle=0"])

@@ -312,7 +312,7 @@ def test_command_oracle_tiny(tmp_path):
     md = (out / "command_oracle.md").read_text()
     assert "Command: `python experiments/command_oracle.py --tiny" in md and len(_rows(md)) == 3
     assert _png_ok(out / "command_oracle.png")
-    for bad in (["--rates", "1.1", "1.2"], ["--yaw-rates", "0.1", "0.4"], ["--gains", "0"]):
+    for bad in (["--rates", "1.1", "1.2"], ["--yaw-rates", "0.1", "0.4"], ["--gains", "0"], ["--force-cap", "0"]):
         r = _script("command_oracle.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
@@ -380,6 +380,31 @@ def test_twist_symmetry_tiny(tmp_path):
     for bad in (["--episodes", "3"], ["--policy", str(tmp_path / "none.msgpack")], ["--run", str(tmp_path)]):
         r = _script("twist_symmetry.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
+
+
+def test_twist_symmetry_phase_profile_tiny(tmp_path):
+    """--phase-profile: the same episodes under twist left, twist right and no force, start phases
+    over the whole cycle; per policy the shares and an onset-phase profile whose bins hold every
+    kept episode; a plot."""
+    import numpy as np
+
+    out = tmp_path / "pp"
+    r = _script("twist_symmetry.py", "--tiny", "--phase-profile", "--anchors-per-cycle", "2", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((out / "phase_profile.json").read_text())
+    assert res["anchors_per_cycle"] == 2 and set(res["stats"]) == {"base", "mirror image"}
+    for who, st in res["stats"].items():
+        data = res["episodes_data"][who]
+        assert 0 < st["n"] == data["kept"] <= data["episodes"] == 8
+        assert sum(b["n"] for b in st["bins"]) == st["n"]
+        ph = np.asarray(data["onset_phase"])
+        assert ((ph >= 0) & (ph < 1)).all() and np.ptp(ph) > 0.25  # spread over the stride, not 0-0.3 s
+        assert st["left"] == pytest.approx(np.mean(data["share_left"]))
+    md = (out / "phase_profile.md").read_text()
+    assert "Command: `python experiments/twist_symmetry.py --tiny --phase-profile" in md and "phase 0 + k/2" in md
+    assert _png_ok(out / "phase_profile.png")
+    r = _script("twist_symmetry.py", "--tiny", "--phase-profile", "--anchors-per-cycle", "0", "--out-dir", tmp_path / "x")
+    assert r.returncode == 2 and "--anchors-per-cycle" in r.stderr and not (tmp_path / "x").exists()
 
 
 def test_correction_probe_mirror():

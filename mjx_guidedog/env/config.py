@@ -116,6 +116,13 @@ class EpisodeConfig:
     # cycle later, so re-anchoring at 0.5 is the mirror image of re-anchoring at 0: a diagnostic
     # for left-right asymmetries that come from the anchor (experiments/twist_symmetry.py).
     anchor_phase: float = 0.0
+    # Re-anchorings per cycle, evenly spaced from anchor_phase. 1 (as always): once, and the closed
+    # loop is not mirror symmetric: with paired episodes over the whole stride, the symmetric H200
+    # base turns the wrong way 0.19 rad under a 3 N twist left and 0.08 rad under twist right
+    # (4.5 s), and re-anchoring at phase 0.5 instead swaps the two (experiments/results/
+    # twist_symmetry/phase_profile/). 2 re-anchors at phase p and p + 0.5, a set that is its own
+    # mirror image, so the env treats left and right alike.
+    anchors_per_cycle: int = 1
     # Reference state initialisation (MI/DeepMimic): with this probability an episode starts in the
     # reference pose and velocities at its start phase instead of the settled default pose. FT's
     # pre-training uses 0 (always the default pose); raising it speeds up imitation learning.
@@ -174,6 +181,8 @@ class EpisodeConfig:
             return "episode.start_phase_max_s must be >= 0"
         if not 0.0 <= self.anchor_phase < 1.0:
             return "episode.anchor_phase must be in [0, 1) (a fraction of the clip's cycle)"
+        if self.anchors_per_cycle < 1:
+            return "episode.anchors_per_cycle must be >= 1"
         if not 0.0 <= self.reference_init_prob <= 1.0:
             return "episode.reference_init_prob must be in [0, 1]"
         if not 0.0 < self.reference_rate[0] <= self.reference_rate[1]:

@@ -261,8 +261,10 @@ class GuideDogEnv(Env):
 
     def _anchor_cycle(self, t_clip) -> jax.Array:
         """Index of the anchor period t_clip is in: it changes (re-anchoring the reference) each
-        time the clip's phase passes episode.anchor_phase (0: at each cycle wrap)."""
-        return jnp.floor(t_clip / self.clip_duration - self.cfg.episode.anchor_phase).astype(jnp.int32)
+        time the clip's phase passes episode.anchor_phase (0: at each cycle wrap) + k /
+        episode.anchors_per_cycle."""
+        ep = self.cfg.episode
+        return jnp.floor((t_clip / self.clip_duration - ep.anchor_phase) * ep.anchors_per_cycle).astype(jnp.int32)
 
     def _anchor(self, qpos, t_clip) -> Anchor:
         f = motion.frame_at(self.clip, t_clip)
