@@ -216,7 +216,7 @@ def plot_profile(res: dict, png: Path) -> None:
         ax.axhline(0, color="k", lw=0.5)
         ax.set(title=f"{who}: mean left {st['left']:+.3f}, right {st['right']:+.3f} rad", xlabel="onset phase (cycles)")
         ax.legend(fontsize=7)
-    axes[0][0].set_ylabel("force's share of the heading change, the way the hand pulls (rad)")
+    axes[0][0].set_ylabel("force's share of the turn (rad, > 0 = followed)")
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)

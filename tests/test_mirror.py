@@ -100,3 +100,56 @@ def test_extras_layout_and_the_trainers_normalised_mirror():
     np.testing.assert_allclose(np.asarray(obs_fn(nz.normalize(norm, obs))),
                                np.asarray(nz.normalize(norm, obs[:, perm] * sign)), atol=1e-5)
     assert act_fn is mirror.mirror_action
+
+
+def _mirror_qvel(v, dadr):
+    """Free-joint velocity (world linear, local angular) and joint rates -> the mirror image's:
+    vy negated, the angular velocity (a pseudo-vector) -S w S-wise: roll and yaw rates negated."""
+    out = np.array(v, copy=True)
+    out[[1, 3, 5]] *= -1.0
+    out[dadr] = np.asarray(mirror.mirror_action(jnp.asarray(v[dadr])))
+    return out
+
+
+def test_the_model_is_mirror_symmetric_but_for_the_trunk_com(robot_model):
+    """With the trunk's COM offset (2.2 mm to the left, the A1's own) set to 0, the accelerations of
+    the mirrored state under mirrored joint torques and a mirrored lateral force at the handle are
+    the mirrored accelerations, feet on the ground included (contacts): the model and the harness
+    are left-right symmetric, so a twist left and a twist right differ only through the closed
+    loop (experiments/results/twist_symmetry/). With the offset they are not, by much more."""
+    import mujoco
+
+    model, spec = robot_model
+    qadr, dadr = np.asarray(spec.qpos_adr), np.asarray(spec.dof_adr)
+    handle = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "handle")
+    clip = motion.load_default_clip()
+    rng = np.random.default_rng(3)
+
+    def worst(m):
+        d, dm, err = mujoco.MjData(m), mujoco.MjData(m), 0.0
+        for t in np.linspace(0.0, motion.duration(clip), 6, endpoint=False):
+            f = motion.frame_at(clip, jnp.asarray(t))
+            q = np.zeros(m.nq)
+            q[2], q[3:7], q[qadr] = float(f.root_pos[2]) - 0.005, np.asarray(f.root_quat), np.asarray(f.joints)
+            v = np.zeros(m.nv)
+            v[0:3], v[3:6], v[dadr] = np.asarray(f.root_lin_vel), rng.normal(size=3) * 0.3, np.asarray(f.joint_vel)
+            tau, fy = rng.normal(size=12) * 5.0, 3.0 * rng.choice([-1.0, 1.0])
+            for data, qq, vv, tt, sy in ((d, q, v, tau, 1.0), (dm, np.asarray(mirror.mirror_qpos(jnp.asarray(q), qadr)),
+                                                           _mirror_qvel(v, dadr), np.asarray(mirror.mirror_action(jnp.asarray(tau))), -1.0)):
+                data.qpos[:], data.qvel[:], data.qfrc_applied[:] = qq, vv, 0.0
+                mujoco.mj_kinematics(m, data)
+                data.qfrc_applied[dadr] = tt
+                mujoco.mj_applyFT(m, data, np.array([0.0, sy * fy, 0.0]), np.zeros(3), data.site_xpos[handle].copy(),
+                                  spec.trunk_body, data.qfrc_applied)
+                mujoco.mj_forward(m, data)
+            assert d.ncon == dm.ncon > 0
+            err = max(err, float(np.abs(d.qacc - _mirror_qvel(dm.qacc, dadr)).max()))
+        return err
+
+    sym = mujoco.MjModel.from_xml_path(spec.model_path)
+    trunk = mujoco.mj_name2id(sym, mujoco.mjtObj.mjOBJ_BODY, "trunk")
+    assert abs(sym.body_ipos[trunk][1] - 0.0022) < 1e-4  # the A1's offset, as modelled
+    with_offset = worst(sym)
+    sym.body_ipos[trunk][1] = 0.0
+    without = worst(sym)
+    assert without < 0.02 < 0.1 * with_offset, (without, with_offset)  # rad/s^2, m/s^2 (|qacc| ~ 100-1000)
