@@ -153,3 +153,70 @@ def test_the_model_is_mirror_symmetric_but_for_the_trunk_com(robot_model):
     sym.body_ipos[trunk][1] = 0.0
     without = worst(sym)
     assert without < 0.02 < 0.1 * with_offset, (without, with_offset)  # rad/s^2, m/s^2 (|qacc| ~ 100-1000)
+
+
+def _symmetric_model_file(tmp_path):
+    """A copy of the A1 + harness MJCF with the trunk COM offset zeroed (the model then mirrors)."""
+    import shutil
+
+    from mjx_guidedog import paths
+
+    dst = tmp_path / "a1_mjcf"
+    shutil.copytree(paths.asset_dir(), dst)
+    xml = dst / "a1_harness.xml"
+    text = xml.read_text()
+    assert text.count('pos="0.012731 0.002186 0.000515"') == 1
+    xml.write_text(text.replace('pos="0.012731 0.002186 0.000515"', 'pos="0.012731 0.0 0.000515"'))
+    return str(dst / "scene.xml")
+
+
+def test_the_env_mirrors_with_the_anchor_half_a_cycle_on(tmp_path):
+    """The env's whole step (PD, latency, reference and its re-anchoring, the handle force, the
+    observation) is mirror symmetric once the anchor moves with the mirror: episode A from start
+    phase t0, re-anchored at phase 0, under a constant twist left, and episode B from t0 + T/2,
+    re-anchored at phase 0.5, under twist right, B driven by the mirror of A's open-loop actions,
+    see mirrored observations through a re-anchoring. With the A1's own 2.2 mm COM offset they
+    part within a step (why the twist probe is run on both models, results/twist_symmetry/)."""
+    import dataclasses
+
+    import jax
+
+    from mjx_guidedog.env import EnvConfig, GuideDogEnv
+    from mjx_guidedog.env import control
+    from mjx_guidedog.env.config import EpisodeConfig, PerturbConfig, RandomizationConfig
+
+    def env(model_file, intent, anchor):
+        return GuideDogEnv(EnvConfig(
+            model_file=model_file, dr=RandomizationConfig(enabled=False),
+            episode=dataclasses.replace(EpisodeConfig(), reference_init_prob=1.0, anchor_phase=anchor),
+            perturb=PerturbConfig(mode="feedback", feedback_model="constant", feedback_force_n=(3.0, 3.0),
+                                  feedback_off_s=(0.1, 0.1), feedback_on_s=(5.0, 5.0), feedback_intents=(intent,))))
+
+    def max_errors(model_file, steps=18):  # re-anchored at 16; open-loop replay gets chaotic after ~20
+        ea, eb = env(model_file, 2, 0.0), env(model_file, 3, 0.5)
+        t0 = 0.1
+
+        @jax.jit
+        def run():
+            sa = ea.reset(jax.random.PRNGKey(0), start_phase=t0)
+            sb = eb.reset(jax.random.PRNGKey(0), start_phase=t0 + ea.clip_duration / 2)
+
+            def body(c, _):
+                sa, sb = c
+                t = ea.clip_time(sa.info["env"], sa.info["steps"] + 1)
+                act = control.target_to_action(motion.frame_at(ea.clip, t).joints)
+                sa, sb = ea.step(sa, act), eb.step(sb, mirror.mirror_action(act))
+                err = jnp.abs(mirror.mirror_obs(sa.obs) - sb.obs[:BASE_OBS_DIM]).max()
+                return (sa, sb), (err, sa.info["env"].anchor.cycle, sb.info["env"].anchor.cycle,
+                                  jnp.linalg.norm(sa.info["env"].handle_force))
+
+            return jax.lax.scan(body, (sa, sb), None, steps)[1]
+
+        return [np.asarray(x) for x in run()]
+
+    err, cycle_a, cycle_b, force = max_errors(_symmetric_model_file(tmp_path))
+    assert cycle_a[-1] > cycle_a[0] and (np.diff(cycle_a) == np.diff(cycle_b)).all()  # re-anchored, together
+    assert force.max() > 2.9  # the twist acts
+    assert err.max() < 2e-3, err
+    err_a1, *_ = max_errors("")  # the A1's own model
+    assert err_a1[:3].max() > 5.0 * err[:3].max() and err_a1.max() > 1e-2, (err_a1, err)
