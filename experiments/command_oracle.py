@@ -1,7 +1,7 @@
 """How well could a base policy follow the person if its reference were commanded perfectly?
 
     python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
-        [--gains 0.5 1] [--force-cap N] [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
+        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle 1] [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
 
 The residual stage can command the base's reference (env.episode.reference_command: the clip's
 rate and yaw rate) as well as correct its joint actions. Before training a residual to do that,
@@ -13,7 +13,8 @@ deterministic policy, the residual preset's feedback forces) of
             each `--gains` value (controllers.IntentCommandController: pull back -> the slowest
             rate, push forward -> the fastest, twist -> the largest yaw rate that way)
 `--force-cap N` caps the hand's force at N newtons (perturb.feedback_force_n = [N, N]; default:
-the residual preset's 30 N), as the residual runs with a lower cap do.
+the residual preset's 30 N), as the residual runs with a lower cap do. `--anchors-per-cycle 2`
+re-anchors the reference twice per cycle (episode.anchors_per_cycle), for a base trained so.
 The oracle reads the intent from the simulator's perturbation state, which no deployed controller
 has: it bounds what a command-giving residual can reach with this base. A base pre-trained on one
 rate and a straight clip falls at any other (experiments/reference_speed.py), so the oracle only
@@ -54,12 +55,15 @@ def parse_args(argv=None):
     p.add_argument("--gains", type=float, nargs="+", default=None, help="oracle command scales in (0, 1]")
     p.add_argument("--force-cap", type=float, default=None,
                    help="the hand's force cap (N; default: the residual preset's feedback_force_n)")
+    p.add_argument("--anchors-per-cycle", type=int, default=1, help="episode.anchors_per_cycle (>= 1)")
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
     pt.fill_unset(a, TINY if a.tiny else FULL)
+    if a.anchors_per_cycle < 1:
+        p.error("--anchors-per-cycle must be >= 1")
     if a.force_cap is not None and not a.force_cap > 0:
         p.error("--force-cap must be > 0 (N)")
     if a.episodes < 1 or a.steps < 40:
@@ -128,7 +132,8 @@ def main(argv=None) -> int:
         cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(a.force_cap,) * 2))
     cap = cfg.perturb.feedback_force_n[1]
     cfg = dataclasses.replace(cfg, episode=dataclasses.replace(
-        cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates)))
+        cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates),
+        anchors_per_cycle=a.anchors_per_cycle))
     env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)
     ctrls = {"base": PolicyController(env, pol)}
     ctrls.update({f"oracle x{g:g}": IntentCommandController(env, pol, g) for g in a.gains})
@@ -145,7 +150,8 @@ def main(argv=None) -> int:
     lines = ["# Following with a perfectly commanded reference (oracle)", "",
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{pt.repo_path(a.policy)}`; {a.episodes} episodes of {a.steps} control steps: 1 s walking, then "
-             f"up to 4 s of one reactive feedback intent (the residual preset's forces, capped at {cap:g} N, DR off, deterministic "
+             f"up to 4 s of one reactive feedback intent (the residual preset's forces, capped at {cap:g} N, DR off, "
+             f"{a.anchors_per_cycle} re-anchoring(s) per cycle, deterministic "
              f"policy, seed {a.seed}, the same episodes for every row). Command ranges: clip rate {a.rates[0]:g}-"
              f"{a.rates[1]:g}, yaw rate {a.yaw_rates[0]:+g} to {a.yaw_rates[1]:+g} rad/s; the oracle gives the "
              "intent's command x gain while the force acts (experiments/command_oracle.py).", "",
@@ -163,7 +169,7 @@ def main(argv=None) -> int:
     (a.out_dir / "command_oracle.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
          "policy": pt.repo_path(a.policy), "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rates": a.rates,
-         "yaw_rates": a.yaw_rates, "gains": a.gains, "force_cap_n": cap, "results": results}, indent=2))
+         "yaw_rates": a.yaw_rates, "gains": a.gains, "force_cap_n": cap, "anchors_per_cycle": a.anchors_per_cycle, "results": results}, indent=2))
     print(f"wrote {a.out_dir / 'command_oracle.md'} ({wall:.0f} s)")
     return 0
 

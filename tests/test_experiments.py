@@ -312,7 +312,8 @@ def test_command_oracle_tiny(tmp_path):
     md = (out / "command_oracle.md").read_text()
     assert "Command: `python experiments/command_oracle.py --tiny" in md and len(_rows(md)) == 3
     assert _png_ok(out / "command_oracle.png")
-    for bad in (["--rates", "1.1", "1.2"], ["--yaw-rates", "0.1", "0.4"], ["--gains", "0"], ["--force-cap", "0"]):
+    for bad in (["--rates", "1.1", "1.2"], ["--yaw-rates", "0.1", "0.4"], ["--gains", "0"], ["--force-cap", "0"],
+                ["--anchors-per-cycle", "0"]):
         r = _script("command_oracle.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
