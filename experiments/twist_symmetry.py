@@ -211,8 +211,9 @@ def plot_profile(res: dict, png: Path) -> None:
         ax.scatter(r["onset_phase"], r["share_right"], s=6, alpha=0.3, color="tab:red")
         ax.plot(mids, [x["left"] for x in st["bins"]], "o-", color="tab:blue", label="twist left")
         ax.plot(mids, [x["right"] for x in st["bins"]], "s-", color="tab:red", label="twist right")
-        ax.plot((mids + 0.5) % 1.0, [x["right"] for x in st["bins"]], "s--", color="tab:red", alpha=0.5,
-                label="twist right, shifted half a cycle (= left if symmetric)")
+        later = np.roll([x["right"] for x in st["bins"]], BINS // 2)  # bin i: the right twist at phase i + 0.5
+        ax.plot(mids, later, "s--", color="tab:red", alpha=0.5,
+                label="twist right half a cycle later (= left if symmetric)")
         ax.axhline(0, color="k", lw=0.5)
         ax.set(title=f"{who}: mean left {st['left']:+.3f}, right {st['right']:+.3f} rad", xlabel="onset phase (cycles)")
         ax.legend(fontsize=7)
