@@ -140,6 +140,18 @@ def standing_yaw(follow_cfg, episodes: int, steps: int, seed: int) -> dict:
 BINS = 8  # onset-phase bins of the profile
 
 
+def anchors_text(a) -> str:
+    """The re-anchoring phases as the md files name them: "0", "0.5", "0 + k/2"."""
+    return f"{a.anchor_phase:g}" + (f" + k/{a.anchors_per_cycle}" if a.anchors_per_cycle > 1 else "")
+
+
+def run_fields(a, machine: str, device: str, wall: float) -> dict:
+    """The JSON fields both outputs share: command, machine, inputs, sizes, the anchoring."""
+    return {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
+            "policy": pt.repo_path(a.policy), "run": pt.repo_path(a.run), "episodes": a.episodes, "steps": a.steps,
+            "seed": a.seed, "anchor_phase": a.anchor_phase, "anchors_per_cycle": a.anchors_per_cycle}
+
+
 def phase_profile(follow_cfg, pol, episodes: int, steps: int, seed: int) -> dict:
     """Paired twist left / twist right / no-force episodes from start phases over the whole cycle
     (module doc, --phase-profile). Returns per policy the per-episode onset phase and shares."""
@@ -169,10 +181,8 @@ def phase_profile(follow_cfg, pol, episodes: int, steps: int, seed: int) -> dict
             along[name] = np.asarray(per["along_command"], np.float64)
             ok = (np.asarray(per["episode_length"]) >= steps) & (np.asarray(per["feedback_steps"]) > 0)
             alive = ok if alive is None else alive & ok
-        # the episodes' clip time at reset (make_follow_eval resets with the first half of the key)
-        t0 = np.asarray(jax.device_get(jax.vmap(env.reset)(jax.random.split(jax.random.split(key)[0], episodes))
-                                       .info["env"].t_ref0), np.float64)
-        onset = (t0 + follow_cfg.perturb.feedback_off_s[0]) / cycle % 1.0
+        # the same key, so the same start phases in every run
+        onset = (np.asarray(per["start_clip_t"], np.float64) + follow_cfg.perturb.feedback_off_s[0]) / cycle % 1.0
         # "none" ran with the twist-left sign (+ = heading turned left), so it is the left drift
         out[who] = {"onset_phase": onset[alive].tolist(),
                     "share_left": (along["twist_left"] - along["none"])[alive].tolist(),
@@ -229,7 +239,7 @@ def write_profile(a, res: dict, follow_cfg, wall: float, machine: str, device: s
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{pt.repo_path(a.policy)}`; env of `{pt.repo_path(a.run)}` (constant 3 N twist from 1 s for "
              f"{(a.steps - 30) / 30:.1f} s, DR off, start phase uniform over the cycle, reference re-anchored at phase "
-             f"{a.anchor_phase:g}{' + k/%d' % a.anchors_per_cycle if a.anchors_per_cycle > 1 else ''}); {a.episodes} episodes of {a.steps} steps, seed {a.seed}, each run three times: "
+             f"{anchors_text(a)}); {a.episodes} episodes of {a.steps} steps, seed {a.seed}, each run three times: "
              "all twist left, all twist right, no force. Kept: the episodes up to the end in all three. Share = heading "
              "change the way the hand pulls minus the no-force episode's (rad; > 0 = followed). Symmetric closed loop: "
              "equal means, and left at phase p = right at p + 0.5.", "",
@@ -253,9 +263,7 @@ def write_profile(a, res: dict, follow_cfg, wall: float, machine: str, device: s
     plot_profile(res, a.out_dir / "phase_profile.png")
     (a.out_dir / "phase_profile.md").write_text("\n".join(lines))
     (a.out_dir / "phase_profile.json").write_text(json.dumps(
-        {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
-         "policy": pt.repo_path(a.policy), "run": pt.repo_path(a.run), "episodes": a.episodes, "steps": a.steps,
-         "seed": a.seed, "anchor_phase": a.anchor_phase, "anchors_per_cycle": a.anchors_per_cycle, "stats": stats, "episodes_data": res}, indent=1))
+        {**run_fields(a, machine, device, wall), "stats": stats, "episodes_data": res}, indent=1))
     print(f"wrote {a.out_dir / 'phase_profile.md'} ({wall:.0f} s)")
 
 
@@ -299,7 +307,7 @@ def main(argv=None) -> int:
     lines = ["# Twist left against twist right: the base and its mirror image in the same episodes", "",
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{pt.repo_path(a.policy)}`; env of `{pt.repo_path(a.run)}` (follow evaluation: 1 s walking, "
-             f"then 4 s of one intent; DR off; reference re-anchored at phase {a.anchor_phase:g}{' + k/%d' % a.anchors_per_cycle if a.anchors_per_cycle > 1 else ''} of its cycle; {a.episodes} episodes of {a.steps} steps per row, seed {a.seed}, the same "
+             f"then 4 s of one intent; DR off; reference re-anchored at phase {anchors_text(a)} of its cycle; {a.episodes} episodes of {a.steps} steps per row, seed {a.seed}, the same "
              "episodes in every row). In a symmetric env the mirror image's twist-left column equals the base's "
              "twist-right column and back (experiments/twist_symmetry.py).", "",
              "| force model | policy | ended early | " + " | ".join(n.replace("_", " ") for n in INTENTS) + " |",
@@ -315,9 +323,7 @@ def main(argv=None) -> int:
     a.out_dir.mkdir(parents=True, exist_ok=True)
     (a.out_dir / "twist_symmetry.md").write_text("\n".join(lines))
     (a.out_dir / "twist_symmetry.json").write_text(json.dumps(
-        {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
-         "policy": pt.repo_path(a.policy), "run": pt.repo_path(a.run), "episodes": a.episodes, "steps": a.steps,
-         "seed": a.seed, "anchor_phase": a.anchor_phase, "anchors_per_cycle": a.anchors_per_cycle, "models": a.models, "rows": rows, "standing_yaw": standing}, indent=2))
+        {**run_fields(a, machine, device, wall), "models": a.models, "rows": rows, "standing_yaw": standing}, indent=2))
     print(f"wrote {a.out_dir / 'twist_symmetry.md'} ({wall:.0f} s)")
     return 0
 

@@ -17,6 +17,8 @@ for 4 s through the handle spring-damper. Per episode:
                    over the 12 joints of |a - a_base| while the feedback acts / outside it, in
                    normalised action units (the training log's residual_size, but of the
                    deterministic policy, without the exploration noise)
+  start_clip_t     the clip time the episode's reference started at (s; EnvExtras.t_ref0), so the
+                   gait phase at the feedback's onset can be read off
   intent_decoded   (a residual with an intent decoder) the fraction of the feedback steps in which
                    the decoder's most probable class is the acting intent: whether the residual's
                    input names the way, apart from whether its correction goes that way
@@ -111,7 +113,7 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
         n = jnp.maximum(acc["n"], 1.0)
         out = dict(force=acc["force"] / n, along_command=acc["along"] / n, followed=(acc["along"] > 0) & (acc["n"] > 0),
                    feedback_steps=acc["n"], intent=acc["intent"], episode_length=acc["length"], episode_return=acc["ret"],
-                   fall_cause=acc["cause"])
+                   fall_cause=acc["cause"], start_clip_t=state.info["env"].t_ref0)
         if measure:
             out.update(correction_feedback=acc["corr_on"] / n, correction_free=acc["corr_off"] / jnp.maximum(acc["n_off"], 1.0))
         if decoder:

@@ -148,7 +148,7 @@ def test_the_model_is_mirror_symmetric_but_for_the_trunk_com(robot_model):
 
     sym = mujoco.MjModel.from_xml_path(spec.model_path)
     trunk = mujoco.mj_name2id(sym, mujoco.mjtObj.mjOBJ_BODY, "trunk")
-    assert abs(sym.body_ipos[trunk][1] - 0.0022) < 1e-4  # the A1's offset, as modelled
+    assert abs(sym.body_ipos[trunk][1] - robot.TRUNK_COM[1]) < 1e-4  # the A1's offset, as modelled
     with_offset = worst(sym)
     sym.body_ipos[trunk][1] = 0.0
     without = worst(sym)
