@@ -1,7 +1,7 @@
 """How well could a base policy follow the person if its reference were commanded perfectly?
 
     python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
-        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle 1] [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
+        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--mirror] [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
 
 The residual stage can command the base's reference (env.episode.reference_command: the clip's
 rate and yaw rate) as well as correct its joint actions. Before training a residual to do that,
@@ -14,7 +14,14 @@ deterministic policy, the residual preset's feedback forces) of
             rate, push forward -> the fastest, twist -> the largest yaw rate that way)
 `--force-cap N` caps the hand's force at N newtons (perturb.feedback_force_n = [N, N]; default:
 the residual preset's 30 N), as the residual runs with a lower cap do. `--anchors-per-cycle 2`
-re-anchors the reference twice per cycle (episode.anchors_per_cycle), for a base trained so.
+re-anchors the reference twice per cycle (episode.anchors_per_cycle); unset, the base's own.
+`--mirror` adds the base's mirror image M_a pi(M_o s) (mjx_guidedog/mirror.py), alone and with the
+same oracle commands (the command is the env's input, so the mirror image gets it unchanged): in a
+left-right symmetric env its twist-left column is the base's twist-right one and back, so where
+the oracle's two twists differ, the swapped columns say whether the difference is the base's.
+The mirror image of a start phase is the phase half a cycle on, so with `--mirror` every row's
+episodes start at a phase drawn over the whole cycle (episode.start_phase_max_s = the clip's
+cycle; the default 0.3 s covers about half of it, and its mirror image the other half).
 The oracle reads the intent from the simulator's perturbation state, which no deployed controller
 has: it bounds what a command-giving residual can reach with this base. A base pre-trained on one
 rate and a straight clip falls at any other (experiments/reference_speed.py), so the oracle only
@@ -55,14 +62,16 @@ def parse_args(argv=None):
     p.add_argument("--gains", type=float, nargs="+", default=None, help="oracle command scales in (0, 1]")
     p.add_argument("--force-cap", type=float, default=None,
                    help="the hand's force cap (N; default: the residual preset's feedback_force_n)")
-    p.add_argument("--anchors-per-cycle", type=int, default=1, help="episode.anchors_per_cycle (>= 1)")
+    p.add_argument("--anchors-per-cycle", type=int, default=None,
+                   help="episode.anchors_per_cycle (>= 1; default: the policy's own)")
+    p.add_argument("--mirror", action="store_true", help="also the base's mirror image, alone and with the oracle")
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
     pt.fill_unset(a, TINY if a.tiny else FULL)
-    if a.anchors_per_cycle < 1:
+    if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
         p.error("--anchors-per-cycle must be >= 1")
     if a.force_cap is not None and not a.force_cap > 0:
         p.error("--force-cap must be > 0 (N)")
@@ -118,15 +127,26 @@ def main(argv=None) -> int:
     t0 = time.time()
     a = parse_args(argv)
     import jax
+    import jax.numpy as jnp
 
+    from correction_probe import MirrorImage
     from mjx_guidedog import follow_eval, policy as policy_lib
     from mjx_guidedog.controllers import IntentCommandController, PolicyController
+    from mjx_guidedog.mirror import mirrored_act
+
+    class MirrorImageOracle(IntentCommandController):
+        """The oracle's commands on top of the base's mirror image instead of the base."""
+
+        def act(self, carry, state, key):
+            return jnp.concatenate([mirrored_act(self.policy, state.obs), self.command(state)], -1)
     from mjx_guidedog.env import GuideDogEnv
     from mjx_guidedog.progress import Progress
     from mjx_guidedog.stages.residual import residual_env
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
+    if a.anchors_per_cycle is None:  # the anchoring the base was trained with
+        a.anchors_per_cycle = pol.env_config.episode.anchors_per_cycle
     cfg = residual_env(dr=False)
     if a.force_cap is not None:
         cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(a.force_cap,) * 2))
@@ -134,9 +154,15 @@ def main(argv=None) -> int:
     cfg = dataclasses.replace(cfg, episode=dataclasses.replace(
         cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates),
         anchors_per_cycle=a.anchors_per_cycle))
+    if a.mirror:  # start phases whose mirror images (half a cycle on) are drawn as often
+        cycle = GuideDogEnv(cfg, num_envs=1).clip_duration
+        cfg = dataclasses.replace(cfg, episode=dataclasses.replace(cfg.episode, start_phase_max_s=cycle))
     env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)
     ctrls = {"base": PolicyController(env, pol)}
     ctrls.update({f"oracle x{g:g}": IntentCommandController(env, pol, g) for g in a.gains})
+    if a.mirror:
+        ctrls["mirror image"] = MirrorImage(env, pol)
+        ctrls.update({f"mirror image oracle x{g:g}": MirrorImageOracle(env, pol, g) for g in a.gains})
     results = {}
     bar = Progress(len(ctrls), unit="controllers", desc="command oracle")
     for label, ctrl in ctrls.items():  # the same episodes (key) for every controller
@@ -151,7 +177,8 @@ def main(argv=None) -> int:
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{pt.repo_path(a.policy)}`; {a.episodes} episodes of {a.steps} control steps: 1 s walking, then "
              f"up to 4 s of one reactive feedback intent (the residual preset's forces, capped at {cap:g} N, DR off, "
-             f"{a.anchors_per_cycle} re-anchoring(s) per cycle, deterministic "
+             f"{a.anchors_per_cycle} re-anchoring(s) per cycle, "
+             f"start phase {'uniform over the whole cycle' if a.mirror else 'the env default'}, deterministic "
              f"policy, seed {a.seed}, the same episodes for every row). Command ranges: clip rate {a.rates[0]:g}-"
              f"{a.rates[1]:g}, yaw rate {a.yaw_rates[0]:+g} to {a.yaw_rates[1]:+g} rad/s; the oracle gives the "
              "intent's command x gain while the force acts (experiments/command_oracle.py).", "",

@@ -1,7 +1,7 @@
 """Can a pre-trained policy walk at another speed when its reference motion is played faster or slower?
 
     python experiments/reference_speed.py [--policy PATH] [--rates 0.6 0.8 1.0 1.2]
-        [--yaw-rates -0.4 0 0.4] [--episodes 100] [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
+        [--yaw-rates -0.4 0 0.4] [--anchors-per-cycle N] [--episodes 100] [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
 
 Following the person (issue: fine-tuning) means walking slower when pulled back and faster when
 pushed: 0.4 m/s slower and 0.3 m/s faster than the clip's 0.9 m/s in the reactive feedback model.
@@ -16,7 +16,8 @@ following has to come from a policy that changes its gait (the residual stage). 
 turning (the person's twist): `--yaw-rates` turns the reference at each rate (rad/s,
 episode.reference_yaw_rate, clip at rate 1) and measures the robot's own yaw rate; a policy
 pre-trained on a straight reference is not expected to follow, one pre-trained with a range of
-yaw rates should.
+yaw rates should. `--anchors-per-cycle N` re-anchors the reference N times per stride
+(episode.anchors_per_cycle; default: the policy's own).
 
 Outputs in OUT_DIR: reference_speed.md (command, machine, device, wall time, table),
 reference_speed.png (forward speed and falls vs the reference speed; yaw rate and falls vs the
@@ -51,6 +52,8 @@ def parse_args(argv=None):
     p.add_argument("--rates", type=float, nargs="+", default=None, help="reference playback rates (1 = the clip)")
     p.add_argument("--yaw-rates", type=float, nargs="*", default=None,
                    help="reference yaw rates (rad/s, > 0 = left) to sweep at clip rate 1; none by default")
+    p.add_argument("--anchors-per-cycle", type=int, default=None,
+                   help="episode.anchors_per_cycle (>= 1; default: the policy's own)")
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode")
     p.add_argument("--seed", type=int, default=0)
@@ -59,6 +62,8 @@ def parse_args(argv=None):
     pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.episodes < 1 or a.steps < 1:
         p.error("--episodes and --steps must be >= 1")
+    if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
+        p.error("--anchors-per-cycle must be >= 1")
     if not a.rates or min(a.rates) <= 0:
         p.error("--rates must be one or more values > 0")
     if not a.policy.is_file():
@@ -102,6 +107,11 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
+    if a.anchors_per_cycle is None:
+        a.anchors_per_cycle = pol.env_config.episode.anchors_per_cycle
+    else:  # another anchoring than the one the policy was trained with
+        pol = pol.replace(env_config=dataclasses.replace(pol.env_config, episode=dataclasses.replace(
+            pol.env_config.episode, anchors_per_cycle=a.anchors_per_cycle)))
     shown = pt.repo_path(a.policy)
     src_path = Path(pol.env_config.motion_file or default_clip_path())
     src = json.loads(src_path.read_text())
@@ -133,7 +143,7 @@ def main(argv=None) -> int:
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{shown}`; clip `{src_path.name}` played at each rate (FrameDuration / rate); "
              f"{a.episodes} episodes x {a.steps} control steps per rate, no perturbation, DR off, deterministic "
-             f"policy, seed {a.seed} (experiments/reference_speed.py). Walking: reached the step limit at a mean "
+             f"policy, seed {a.seed}, {a.anchors_per_cycle} re-anchoring(s) per cycle (experiments/reference_speed.py). Walking: reached the step limit at a mean "
              "forward speed within 20% of the reference's.", "",
              "| rate | reference speed (m/s) | robot forward speed (m/s) | fell | episode length (steps) | walking |",
              "|---|---|---|---|---|---|"]
@@ -142,7 +152,7 @@ def main(argv=None) -> int:
                      f"{r['episode_length']:.0f} | {r['walking_rate']:.2f} |")
     if yaw_rows:
         lines += ["", f"Turning: the clip at rate 1 with its heading turned at each yaw rate (episode.reference_yaw_rate, "
-                  "re-anchored to the robot at each cycle); the robot's yaw rate is its mean over the steps it was up.", "",
+                  f"re-anchored to the robot {a.anchors_per_cycle} time(s) per cycle); the robot's yaw rate is its mean over the steps it was up.", "",
                   "| reference yaw rate (rad/s) | robot yaw rate (rad/s, mean +- std over episodes) | fell | episode length (steps) |",
                   "|---|---|---|---|"]
         for r in yaw_rows:
@@ -152,7 +162,7 @@ def main(argv=None) -> int:
     (a.out_dir / "reference_speed.md").write_text("\n".join(lines))
     (a.out_dir / "reference_speed.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "policy": shown,
-         "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rows": rows,
+         "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "anchors_per_cycle": a.anchors_per_cycle, "rows": rows,
          "yaw_rows": yaw_rows}, indent=2))
     print(f"wrote {a.out_dir / 'reference_speed.md'} ({wall:.0f} s)")
     return 0

@@ -1,7 +1,7 @@
 """Is the twist left / twist right difference the gait's or the env's?
 
     python experiments/twist_symmetry.py [--policy PATH] [--run RESIDUAL_RUN] [--episodes 200]
-        [--steps 165] [--anchor-phase 0] [--anchors-per-cycle 1] [--models follow arm0 constant3 constant0] [--seed 0]
+        [--steps 165] [--anchor-phase P] [--anchors-per-cycle N] [--models follow arm0 constant3 constant0] [--seed 0]
         [--phase-profile] [--out-dir DIR] [--tiny]
 
 The correction probe (results/correction_probe) finds twist left and twist right unequal on every
@@ -21,7 +21,9 @@ it), in four force models:
 (`--models`: follow, arm0, constant3, constant0; default all.) `--anchor-phase P` re-anchors the
 reference at phase P of the clip's cycle instead of at its wrap (episode.anchor_phase). The clip's
 mirror image is the clip half a cycle later, so a difference that comes from where the anchor
-sits swaps sides at P = 0.5.
+sits swaps sides at P = 0.5. `--anchors-per-cycle N` re-anchors N times per cycle, from P on (2 is
+a mirror-symmetric set). Both default to the base policy's own (1 and 0 for the bases trained
+before episode.anchors_per_cycle existed).
 
 It also runs a standing robot (action 0, the default pose; at least 64 episodes) under a constant
 3 N twist. There the yaw after 4 s under twist left should be minus that under twist right: the
@@ -74,10 +76,12 @@ def parse_args(argv=None):
                    help="a --stage residual run directory whose env the episodes use")
     p.add_argument("--episodes", type=int, default=None, help="episodes per row (about a quarter per intent)")
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
-    p.add_argument("--anchor-phase", type=float, default=0.0,
-                   help="episode.anchor_phase: where in the cycle the reference is re-anchored ([0, 1))")
-    p.add_argument("--anchors-per-cycle", type=int, default=1,
-                   help="episode.anchors_per_cycle: re-anchorings per cycle, from --anchor-phase (2: a mirror-symmetric set)")
+    p.add_argument("--anchor-phase", type=float, default=None,
+                   help="episode.anchor_phase: where in the cycle the reference is re-anchored ([0, 1); "
+                        "default: the policy's own)")
+    p.add_argument("--anchors-per-cycle", type=int, default=None,
+                   help="episode.anchors_per_cycle: re-anchorings per cycle, from --anchor-phase (2: a mirror-symmetric "
+                        "set; default: the policy's own)")
     p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="force models to run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--phase-profile", action="store_true",
@@ -90,9 +94,9 @@ def parse_args(argv=None):
         p.error(f"--policy: {a.policy} is not a file")
     if not (a.run / "config.json").is_file():
         p.error(f"--run: {a.run} has no config.json (a --stage residual run directory)")
-    if not 0.0 <= a.anchor_phase < 1.0:
+    if a.anchor_phase is not None and not 0.0 <= a.anchor_phase < 1.0:
         p.error("--anchor-phase must be in [0, 1) (a fraction of the clip's cycle)")
-    if a.anchors_per_cycle < 1:
+    if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
         p.error("--anchors-per-cycle must be >= 1")
     if a.episodes < 4:
         p.error("--episodes must be >= 4")
@@ -283,6 +287,10 @@ def main(argv=None) -> int:
     machine, device = pt.machine_description(), pt.jax_description()
     _, env_cfg, _ = follow_compare.controllers(SimpleNamespace(finetune=None, residual=a.run, arm_tau=None))
     pol = policy_lib.load(a.policy)
+    # unset, the anchoring is the one the base was trained with (a base trained with two anchors
+    # per cycle would walk a different reference under one)
+    a.anchor_phase = pol.env_config.episode.anchor_phase if a.anchor_phase is None else a.anchor_phase
+    a.anchors_per_cycle = pol.env_config.episode.anchors_per_cycle if a.anchors_per_cycle is None else a.anchors_per_cycle
     follow_cfg = follow_eval.follow_env_config(env_cfg, a.steps)
     follow_cfg = dataclasses.replace(follow_cfg, episode=dataclasses.replace(follow_cfg.episode,
                                                                              anchor_phase=a.anchor_phase,

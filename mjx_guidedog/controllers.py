@@ -212,7 +212,10 @@ class IntentCommandController(PolicyController):
         super().__init__(env, policy)
         self.gain = gain
 
-    def act(self, carry, state, key):
+    def command(self, state):
+        """(..., 2) reference command [rate, yaw] in [-1, 1] the intent asks for, 0 with no force."""
         fb = state.info["env"].perturb.feedback
-        u = jnp.asarray(self.COMMANDS)[fb.intent] * (self.gain * fb.interval.active)[..., None]
-        return jnp.concatenate([super().act(carry, state, key), u], -1)
+        return jnp.asarray(self.COMMANDS)[fb.intent] * (self.gain * fb.interval.active)[..., None]
+
+    def act(self, carry, state, key):
+        return jnp.concatenate([super().act(carry, state, key), self.command(state)], -1)

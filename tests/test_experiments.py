@@ -279,6 +279,42 @@ def test_reference_speed_tiny(tmp_path):
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
 
+def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
+    """A base trained with two re-anchorings per cycle is probed with two unless told otherwise: the
+    command oracle and the reference-speed sweep read episode.anchors_per_cycle from the policy.
+    (Also the oracle's --mirror rows.)"""
+    sys.path.insert(0, str(EXP))
+    try:
+        import paper_tables as pt
+    finally:
+        sys.path.pop(0)
+    from mjx_guidedog import checkpoint
+
+    actor, normalizer, meta = checkpoint.load_policy(pt.WALKING)
+    meta["env"]["episode"]["anchors_per_cycle"] = 2
+    two = tmp_path / "anchors2.msgpack"
+    checkpoint.save_policy(two, actor, normalizer, meta)
+    r = _script("command_oracle.py", "--tiny", "--policy", two, "--episodes", 2, "--steps", 40, "--mirror",
+                "--out-dir", tmp_path / "co")
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((tmp_path / "co" / "command_oracle.json").read_text())
+    assert res["anchors_per_cycle"] == 2
+    # --mirror: the mirror image alone and with the oracle's commands, a different policy in the same episodes
+    res = res["results"]
+    assert set(res) == {"base", "oracle x1", "mirror image", "mirror image oracle x1"}
+    assert res["mirror image"]["along_command"]["mean"] != res["base"]["along_command"]["mean"]
+    assert res["mirror image oracle x1"]["along_command"]["mean"] != res["mirror image"]["along_command"]["mean"]
+    assert "2 re-anchoring(s) per cycle" in (tmp_path / "co" / "command_oracle.md").read_text()
+    for policy, flag, want in ((two, [], 2), (pt.WALKING, [], 1), (pt.WALKING, ["--anchors-per-cycle", "2"], 2)):
+        out = tmp_path / f"rs{want}{len(flag)}"
+        r = _script("reference_speed.py", "--tiny", "--policy", policy, "--rates", "1.0", "--yaw-rates",
+                    "--out-dir", out, *flag)
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+        assert json.loads((out / "reference_speed.json").read_text())["anchors_per_cycle"] == want
+    r = _script("reference_speed.py", "--tiny", "--anchors-per-cycle", "0", "--out-dir", tmp_path / "x")
+    assert r.returncode == 2 and "--anchors-per-cycle" in r.stderr and not (tmp_path / "x").exists()
+
+
 def test_mirror_probe_tiny(tmp_path):
     """The symmetric clip measures as symmetric (so the asymmetry reported for the base is the
     base's); beta 0 is the base, which stays up, and beta 1 acts differently; bad flags refused."""
