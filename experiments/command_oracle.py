@@ -132,16 +132,16 @@ def main(argv=None) -> int:
     from correction_probe import MirrorImage
     from mjx_guidedog import follow_eval, policy as policy_lib
     from mjx_guidedog.controllers import IntentCommandController, PolicyController
+    from mjx_guidedog.env import GuideDogEnv
     from mjx_guidedog.mirror import mirrored_act
+    from mjx_guidedog.progress import Progress
+    from mjx_guidedog.stages.residual import residual_env
 
     class MirrorImageOracle(IntentCommandController):
         """The oracle's commands on top of the base's mirror image instead of the base."""
 
         def act(self, carry, state, key):
             return jnp.concatenate([mirrored_act(self.policy, state.obs), self.command(state)], -1)
-    from mjx_guidedog.env import GuideDogEnv
-    from mjx_guidedog.progress import Progress
-    from mjx_guidedog.stages.residual import residual_env
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
