@@ -145,8 +145,7 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
-    if a.anchors_per_cycle is None:  # the anchoring the base was trained with
-        a.anchors_per_cycle = pol.env_config.episode.anchors_per_cycle
+    pt.own_episode_settings(a, pol, ("anchors_per_cycle",))  # the anchoring the base was trained with
     cfg = residual_env(dr=False)
     if a.force_cap is not None:
         cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(a.force_cap,) * 2))
@@ -155,8 +154,7 @@ def main(argv=None) -> int:
         cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates),
         anchors_per_cycle=a.anchors_per_cycle))
     if a.mirror:  # start phases whose mirror images (half a cycle on) are drawn as often
-        cycle = GuideDogEnv(cfg, num_envs=1).clip_duration
-        cfg = dataclasses.replace(cfg, episode=dataclasses.replace(cfg.episode, start_phase_max_s=cycle))
+        cfg = pt.whole_cycle_starts(cfg)
     env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)
     ctrls = {"base": PolicyController(env, pol)}
     ctrls.update({f"oracle x{g:g}": IntentCommandController(env, pol, g) for g in a.gains})

@@ -43,6 +43,7 @@ on a GPU).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -149,6 +150,25 @@ def repo_path(path: Path) -> str:
     whatever the working directory), else as given."""
     full = Path(path).resolve()
     return os.path.relpath(full, REPO) if full.is_relative_to(REPO) else str(path)
+
+
+def own_episode_settings(args, pol, names) -> None:
+    """Fill each of `names` left unset (None) in `args` with the policy's own
+    env_config.episode value. Why: a probe of a base trained with, e.g., two re-anchorings per
+    cycle would otherwise walk a reference that base never saw (the probes' default)."""
+    for name in names:
+        if getattr(args, name) is None:
+            setattr(args, name, getattr(pol.env_config.episode, name))
+
+
+def whole_cycle_starts(cfg):
+    """`cfg` with episode start phases drawn over the clip's whole cycle (start_phase_max_s = its
+    duration, s) instead of the default 0.3 s. Why: the pace clip's mirror image is the clip half a
+    cycle on, so only starts over the whole cycle draw each start phase and its mirror image alike."""
+    from mjx_guidedog.env import GuideDogEnv
+
+    cycle = GuideDogEnv(cfg, num_envs=1).clip_duration
+    return dataclasses.replace(cfg, episode=dataclasses.replace(cfg.episode, start_phase_max_s=cycle))
 
 
 def write_atomic(path: Path, text: str) -> None:

@@ -107,11 +107,10 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
-    if a.anchors_per_cycle is None:
-        a.anchors_per_cycle = pol.env_config.episode.anchors_per_cycle
-    else:  # another anchoring than the one the policy was trained with
+    if a.anchors_per_cycle is not None:  # another anchoring than the one the policy was trained with
         pol = pol.replace(env_config=dataclasses.replace(pol.env_config, episode=dataclasses.replace(
             pol.env_config.episode, anchors_per_cycle=a.anchors_per_cycle)))
+    pt.own_episode_settings(a, pol, ("anchors_per_cycle",))
     shown = pt.repo_path(a.policy)
     src_path = Path(pol.env_config.motion_file or default_clip_path())
     src = json.loads(src_path.read_text())

@@ -169,8 +169,8 @@ def phase_profile(follow_cfg, pol, episodes: int, steps: int, seed: int) -> dict
     from mjx_guidedog.env.perturbations import TWIST_LEFT, TWIST_RIGHT
 
     const = variants(follow_cfg)["constant3"][1]
-    cycle = GuideDogEnv(const, num_envs=1).clip_duration
-    base = dataclasses.replace(const, episode=dataclasses.replace(const.episode, start_phase_max_s=cycle))
+    base = pt.whole_cycle_starts(const)
+    cycle = base.episode.start_phase_max_s  # the clip's cycle (s)
     runs = {"twist_left": (TWIST_LEFT, 3.0), "twist_right": (TWIST_RIGHT, 3.0), "none": (TWIST_LEFT, 0.0)}
     key = jax.random.PRNGKey(seed)
     out = {}
@@ -289,8 +289,7 @@ def main(argv=None) -> int:
     pol = policy_lib.load(a.policy)
     # unset, the anchoring is the one the base was trained with (a base trained with two anchors
     # per cycle would walk a different reference under one)
-    a.anchor_phase = pol.env_config.episode.anchor_phase if a.anchor_phase is None else a.anchor_phase
-    a.anchors_per_cycle = pol.env_config.episode.anchors_per_cycle if a.anchors_per_cycle is None else a.anchors_per_cycle
+    pt.own_episode_settings(a, pol, ("anchor_phase", "anchors_per_cycle"))
     follow_cfg = follow_eval.follow_env_config(env_cfg, a.steps)
     follow_cfg = dataclasses.replace(follow_cfg, episode=dataclasses.replace(follow_cfg.episode,
                                                                              anchor_phase=a.anchor_phase,
