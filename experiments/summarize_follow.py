@@ -25,7 +25,8 @@ ROWS = (("follow", "force", "mean force magnitude at the handle during feedback 
 OPTIONAL_ROWS = (("follow", "correction_feedback", "mean correction abs(a - a_base) during feedback (deterministic, action units)"),
                  ("follow", "correction_free", "mean correction abs(a - a_base) outside the feedback (deterministic)"),
                  ("random_push", "correction", "mean correction abs(a - a_base) under random pushes (deterministic)"),
-                 ("follow", "intent_decoded", "feedback steps where the residual's intent decoder names the intent"))
+                 ("follow", "intent_decoded", "feedback steps where the residual's intent decoder names the intent"),
+                 ("follow", "net_followed_rate", "episodes that moved the commanded way net of their force-free twin"))
 INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")
 
 
@@ -79,7 +80,8 @@ def tables(res: dict, names) -> list[str]:
         if any(key in res[n][group] for n in names):
             lines.append(f"| {label} | " + " | ".join(_cell(res[n][group][key]) if key in res[n][group] else "-"
                                                      for n in names) + " |")
-    lines += ["", "Per intent (episodes; force N; motion along the command; falls by cause, fall_cause in "
+    lines += ["", "Per intent (episodes; force N; motion along the command, net of the force-free twin in "
+              "brackets where run; falls by cause, fall_cause in "
               "mjx_guidedog/follow_eval.py):", "",
               "| intent | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for it in INTENTS:
@@ -91,7 +93,9 @@ def tables(res: dict, names) -> list[str]:
             why = "" if falls is None else "; falls " + (", ".join(f"{c} {k}" for c, k in falls.items() if k) or "0")
             dec = f.get(it + "_decoded")  # a residual with an intent decoder
             why += "" if dec is None else f"; decoded {dec:.0%}"
-            cells.append(f"{n_ep} ep" if force is None else f"{n_ep} ep; {force:.2f} N; {along:+.3f}{why}")
+            net = f.get(it + "_net_along")  # written since the force-free twin was run
+            net = "" if net is None else f" (net {net:+.3f})"
+            cells.append(f"{n_ep} ep" if force is None else f"{n_ep} ep; {force:.2f} N; {along:+.3f}{net}{why}")
         lines.append(f"| {it} | " + " | ".join(cells) + " |")
     return lines
 

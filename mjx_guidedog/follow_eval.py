@@ -22,6 +22,13 @@ for 4 s through the handle spring-damper. Per episode:
   intent_decoded   (a residual with an intent decoder) the fraction of the feedback steps in which
                    the decoder's most probable class is the acting intent: whether the residual's
                    input names the way, apart from whether its correction goes that way
+Net of the unaided motion (evaluate_controller, follow_summary's `unaided`): the same episodes
+again with the force capped at 0 N (same key: the same start phases, intents and hand path, and the
+same first second, so the pair differs only by the force), and per intent the mean of along_command
+minus the twin's (`<intent>_net_along`) and `net_followed_rate`, the fraction of episodes whose net
+is > 0. Why: a base that speeds up by itself after the first second (the two-anchor H200 base,
++0.29 m/s with no force, experiments/results/command_oracle/mirror_yaw_anchors2_cap0001_mirror/)
+scores every push forward as followed and every pull back as not, whatever the force did.
 Random-push episodes (600 steps, pushes as in training): the imitation return and the fall rate,
 which the follow behaviour must not cost.
 """
@@ -51,6 +58,11 @@ def follow_env_config(cfg: EnvConfig, steps: int = 165) -> EnvConfig:
     cfg = eval_env_config(cfg, steps, "feedback", dr=False)
     return dataclasses.replace(cfg, perturb=dataclasses.replace(
         cfg.perturb, feedback_model="reactive", feedback_off_s=(1.0, 1.0), feedback_on_s=(4.0, 4.0)))
+
+
+def unaided_config(cfg: EnvConfig) -> EnvConfig:
+    """A follow config's force-free twin: the same intents and hand path, the force capped at 0 N."""
+    return dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(0.0, 0.0)))
 
 
 def _wrap(a):
@@ -123,10 +135,14 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
     return jax.jit(run)
 
 
-def follow_summary(per: dict, steps: int) -> dict:
-    """Per-episode arrays of make_follow_eval -> summary; `steps` = the episodes' step limit."""
+def follow_summary(per: dict, steps: int, unaided: dict | None = None) -> dict:
+    """Per-episode arrays of make_follow_eval -> summary; `steps` = the episodes' step limit;
+    `unaided`: the same run's arrays in unaided_config with the same key (module doc: net rows)."""
     per = {k: np.asarray(v) for k, v in per.items()}
     has = per["feedback_steps"] > 0
+    if unaided is not None:
+        both = has & (np.asarray(unaided["feedback_steps"]) > 0)
+        net = per["along_command"] - np.asarray(unaided["along_command"])
     out = {"episodes": int(len(has)), "episodes_with_feedback": int(has.sum())}
     for k in ("force", "along_command"):
         v = per[k][has]
@@ -145,9 +161,13 @@ def follow_summary(per: dict, steps: int) -> dict:
         out[f"{name}_along"] = float(per["along_command"][m].mean()) if m.any() else float("nan")
         out[f"{name}_force"] = float(per["force"][m].mean()) if m.any() else float("nan")
         out[f"{name}_episodes"] = int(m.sum())
+        if unaided is not None:
+            out[f"{name}_net_along"] = float(net[m & both].mean()) if (m & both).any() else float("nan")
         if "intent_decoded" in per:
             out[f"{name}_decoded"] = decoded(m)
         out[f"{name}_falls"] = {c: int((m & (per["fall_cause"] == j)).sum()) for j, c in enumerate(FALL_CAUSES)}
+    if unaided is not None:
+        out["net_followed_rate"] = float((net[both] > 0).mean()) if both.any() else float("nan")
     out["fell_rate"] = float((per["episode_length"] < steps).mean())  # ended before the time limit
     out["fall_causes"] = {c: int((per["fall_cause"] == j).sum()) for j, c in enumerate(FALL_CAUSES)}
     return out
@@ -159,11 +179,15 @@ def evaluate_controller(env_cfg: EnvConfig, make_controller, episodes: int = 100
     import time
 
     t0 = time.time()
-    print(f"follow evaluation: {episodes} feedback episodes x {follow_steps} steps, then {episodes} push "
+    print(f"follow evaluation: {episodes} feedback episodes x {follow_steps} steps and their force-free twins, then {episodes} push "
           f"episodes x {push_steps} steps (one compile each; minutes on a CPU)", flush=True)
-    env_f = GuideDogEnv(follow_env_config(env_cfg, follow_steps), num_envs=episodes)
-    follow = follow_summary(jax.device_get(make_follow_eval(env_f, make_controller(env_f), episodes, follow_steps)(
-        jax.random.PRNGKey(seed))), follow_steps)
+    per_f = {}
+    for name, cfg in (("force", follow_env_config(env_cfg, follow_steps)),
+                      ("unaided", unaided_config(follow_env_config(env_cfg, follow_steps)))):
+        env_f = GuideDogEnv(cfg, num_envs=episodes)  # the same key for both: paired episodes
+        per_f[name] = jax.device_get(make_follow_eval(env_f, make_controller(env_f), episodes, follow_steps)(
+            jax.random.PRNGKey(seed)))
+    follow = follow_summary(per_f["force"], follow_steps, unaided=per_f["unaided"])
     push_cfg = eval_env_config(env_cfg, push_steps, "random", dr=False)
     env_p = GuideDogEnv(push_cfg, num_envs=episodes)
     ctrl = make_controller(env_p)

@@ -631,3 +631,13 @@ def test_summarize_follow_shows_the_correction_rows_only_where_recorded(tmp_path
     during = [k for k in rows if k.startswith("mean correction") and "during feedback" in k]
     assert len(during) == 1 and rows[during[0]] == ["-", "0.012"]
     assert [v for k, v in rows.items() if "under random pushes (deterministic)" in k] == [["-", "0.007"]]
+    assert "net of their force-free twin" not in (new / "follow_summary.md").read_text()  # written before the twin was run
+    for ctrl, net in (("pretrained", -0.25), ("residual", 0.125)):
+        res[ctrl]["follow"].update(net_followed_rate=0.5, pull_back_net_along=net)
+    (new / "follow_eval.json").write_text(json.dumps(res))
+    r = _script("summarize_follow.py", new, "--command", "c", "--machine", "m", timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = {row[0]: row[1:] for row in _rows((new / "follow_summary.md").read_text())}
+    assert [v for k, v in rows.items() if "net of their force-free twin" in k] == [["0.500", "0.500"]]
+    assert "(net -0.250)" in rows["pull_back"][0] and "(net +0.125)" in rows["pull_back"][1]
+    assert "(net" not in rows["push_forward"][0]

@@ -533,3 +533,41 @@ def test_mirror_weight_is_refused_where_there_is_no_mirror_image():
     assert "mirror_weight" in REDQConfig(mirror_weight=-1.0).validate()
     pre = pretrain.PRESETS["smoke"]
     assert dataclasses.replace(pre, redq=dataclasses.replace(pre.redq, mirror_weight=0.1)).validate() is None
+
+
+def test_follow_net_rows_subtract_the_force_free_twin():
+    from mjx_guidedog import follow_eval
+
+    per = {"feedback_steps": np.array([0, 5, 9, 4]), "force": np.array([0.0, 3.0, 4.0, 2.0]),
+           "along_command": np.array([0.0, -0.1, 0.3, 0.2]), "followed": np.array([False, False, True, True]),
+           "intent": np.array([0, 0, 1, 1]), "episode_length": np.array([60] * 4), "fall_cause": np.array([-1] * 4)}
+    # the twin moved +0.2 / +0.5 / +0.1 by itself (the speed-up of a base after the first second)
+    twin = {"feedback_steps": np.array([0, 5, 9, 4]), "along_command": np.array([0.0, -0.3, 0.5, 0.1])}
+    s = follow_eval.follow_summary(per, 60, unaided=twin)
+    assert s["followed_rate"] == 2 / 3  # raw: the pull back "failed", both pushes "followed"
+    assert abs(s["pull_back_net_along"] - 0.2) < 1e-9  # -0.1 against the twin's -0.3
+    assert abs(s["push_forward_net_along"] + 0.05) < 1e-9  # (-0.2 + 0.1) / 2
+    assert abs(s["net_followed_rate"] - 2 / 3) < 1e-9  # +0.2, -0.2, +0.1
+    assert "net_followed_rate" not in follow_eval.follow_summary(per, 60)  # no twin, no net rows
+    # a twin that never reached the feedback leaves the pair out
+    s = follow_eval.follow_summary(per, 60, unaided={**twin, "feedback_steps": np.array([0, 0, 9, 4])})
+    assert s["pull_back_net_along"] != s["pull_back_net_along"] and abs(s["net_followed_rate"] - 0.5) < 1e-9
+
+
+def test_the_force_free_twin_has_the_same_episodes_without_the_force(base_policy):
+    from mjx_guidedog import follow_eval, policy
+    from mjx_guidedog.controllers import PolicyController
+    from mjx_guidedog.env import GuideDogEnv
+
+    cfg = follow_eval.follow_env_config(EnvConfig(), steps=30)
+    cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_off_s=(0.1, 0.1)))
+    pol = policy.load(base_policy)
+    per = {}
+    for name, c in (("force", cfg), ("twin", follow_eval.unaided_config(cfg))):
+        env = GuideDogEnv(c, num_envs=4)
+        per[name] = jax.device_get(follow_eval.make_follow_eval(env, PolicyController(env, pol), 4, 30)(jax.random.PRNGKey(3)))
+    have = np.asarray(per["twin"]["feedback_steps"]) > 0
+    assert have.any()
+    np.testing.assert_array_equal(per["twin"]["intent"], per["force"]["intent"])
+    np.testing.assert_array_equal(per["twin"]["start_clip_t"], per["force"]["start_clip_t"])
+    assert np.all(np.asarray(per["twin"]["force"]) == 0) and np.all(np.asarray(per["force"]["force"])[have] > 0)
