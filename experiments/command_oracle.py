@@ -1,7 +1,8 @@
 """How well could a base policy follow the person if its reference were commanded perfectly?
 
     python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
-        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--mirror] [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
+        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--mirror] [--net] [--episodes 100] [--steps 165]
+        [--seed 0] [--out-dir DIR] [--tiny]
 
 The residual stage can command the base's reference (env.episode.reference_command: the clip's
 rate and yaw rate) as well as correct its joint actions. Before training a residual to do that,
@@ -19,6 +20,12 @@ re-anchors the reference twice per cycle (episode.anchors_per_cycle); unset, the
 same oracle commands (the command is the env's input, so the mirror image gets it unchanged): in a
 left-right symmetric env its twist-left column is the base's twist-right one and back, so where
 the oracle's two twists differ, the swapped columns say whether the difference is the base's.
+`--net` also runs the base alone in the force-free twin of the episodes (follow_eval.unaided_config:
+the same key, intents and first second, the force capped at 0 N) and gives every row its motion net
+of that (the base's own speed-up or drift with no hand), per intent and as the share of episodes
+that moved the commanded way net of it. The base's twin for every row, not each row's own: the
+oracle reads the intent from the simulator, so in its own twin it would turn or change speed
+without the force, and the net would hide the command it is there to measure.
 The mirror image of a start phase is the phase half a cycle on, so with `--mirror` every row's
 episodes start at a phase drawn over the whole cycle (episode.start_phase_max_s = the clip's
 cycle; the default 0.3 s covers about half of it, and its mirror image the other half).
@@ -65,6 +72,7 @@ def parse_args(argv=None):
     p.add_argument("--anchors-per-cycle", type=int, default=None,
                    help="episode.anchors_per_cycle (>= 1; default: the policy's own)")
     p.add_argument("--mirror", action="store_true", help="also the base's mirror image, alone and with the oracle")
+    p.add_argument("--net", action="store_true", help="also every row's motion net of the base's force-free twin")
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
     p.add_argument("--seed", type=int, default=0)
@@ -161,11 +169,16 @@ def main(argv=None) -> int:
     if a.mirror:
         ctrls["mirror image"] = MirrorImage(env, pol)
         ctrls.update({f"mirror image oracle x{g:g}": MirrorImageOracle(env, pol, g) for g in a.gains})
-    results = {}
-    bar = Progress(len(ctrls), unit="controllers", desc="command oracle")
+    results, twin = {}, None
+    bar = Progress(len(ctrls) + a.net, unit="controllers", desc="command oracle")
+    if a.net:  # the base in the force-free twin of the same episodes
+        env0 = GuideDogEnv(follow_eval.unaided_config(env.cfg), num_envs=a.episodes)
+        twin = jax.device_get(follow_eval.make_follow_eval(env0, PolicyController(env0, pol), a.episodes, a.steps)(
+            jax.random.PRNGKey(a.seed)))
+        bar.update(1, controller="base, no force")
     for label, ctrl in ctrls.items():  # the same episodes (key) for every controller
         per = jax.device_get(follow_eval.make_follow_eval(env, ctrl, a.episodes, a.steps)(jax.random.PRNGKey(a.seed)))
-        results[label] = follow_eval.finite(follow_eval.follow_summary(per, a.steps))
+        results[label] = follow_eval.finite(follow_eval.follow_summary(per, a.steps, unaided=twin))
         bar.update(1, controller=label)
     bar.close()
     wall = time.time() - t0
@@ -180,21 +193,27 @@ def main(argv=None) -> int:
              f"policy, seed {a.seed}, the same episodes for every row). Command ranges: clip rate {a.rates[0]:g}-"
              f"{a.rates[1]:g}, yaw rate {a.yaw_rates[0]:+g} to {a.yaw_rates[1]:+g} rad/s; the oracle gives the "
              "intent's command x gain while the force acts (experiments/command_oracle.py).", "",
-             "| controller | mean handle force (N) | moved the commanded way | ended early | "
-             + " | ".join(f"{n.replace('_', ' ')}: force N / along" for n in INTENTS) + " |",
-             "|---|---|---|---|" + "---|" * len(INTENTS)]
+             "| controller | mean handle force (N) | moved the commanded way | "
+             + ("net of the base's twin | " if a.net else "") + "ended early | "
+             + " | ".join(f"{n.replace('_', ' ')}: force N / along" + (" (net)" if a.net else "") for n in INTENTS) + " |",
+             "|---|---|---|" + ("---|" if a.net else "") + "---|" + "---|" * len(INTENTS)]
     for label, s in results.items():
-        per_intent = " | ".join(f"{_num(s[f'{n}_force'], '.1f')} / {_num(s[f'{n}_along'], '+.2f')}" for n in INTENTS)
+        net = lambda n: f" ({_num(s[f'{n}_net_along'], '+.2f')})" if a.net else ""
+        per_intent = " | ".join(f"{_num(s[f'{n}_force'], '.1f')} / {_num(s[f'{n}_along'], '+.2f')}{net(n)}" for n in INTENTS)
         lines.append(f"| {label} | {_num(s['force']['mean'], '.1f')} | {_num(s['followed_rate'], '.2f')} | "
-                     f"{_num(s['fell_rate'], '.2f')} | {per_intent} |")
+                     + (f"{_num(s['net_followed_rate'], '.2f')} | " if a.net else "")
+                     + f"{_num(s['fell_rate'], '.2f')} | {per_intent} |")
     lines += ["", "Along the command: pull / push in m/s of velocity change the way the hand moves, twist in rad "
-              "of heading change the way it pulls (> 0 = followed).", "",
+              "of heading change the way it pulls (> 0 = followed)"
+              + ("; in brackets net of the base alone in the force-free twin of the same episodes (--net)" if a.net else "")
+              + ".", "",
               "![command oracle](command_oracle.png)", ""]
     (a.out_dir / "command_oracle.md").write_text("\n".join(lines))
     (a.out_dir / "command_oracle.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
          "policy": pt.repo_path(a.policy), "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rates": a.rates,
-         "yaw_rates": a.yaw_rates, "gains": a.gains, "force_cap_n": cap, "anchors_per_cycle": a.anchors_per_cycle, "results": results}, indent=2))
+         "yaw_rates": a.yaw_rates, "gains": a.gains, "force_cap_n": cap, "anchors_per_cycle": a.anchors_per_cycle,
+         "net_of_base_twin": a.net, "results": results}, indent=2))
     print(f"wrote {a.out_dir / 'command_oracle.md'} ({wall:.0f} s)")
     return 0
 
