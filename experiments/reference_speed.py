@@ -1,7 +1,7 @@
 """Can a pre-trained policy walk at another speed when its reference motion is played faster or slower?
 
     python experiments/reference_speed.py [--policy PATH] [--rates 0.6 0.8 1.0 1.2]
-        [--yaw-rates -0.4 0 0.4] [--anchors-per-cycle N] [--episodes 100] [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
+        [--yaw-rates -0.4 0 0.4] [--anchors-per-cycle N] [--hold-heading RAD] [--episodes 100] [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
 
 Following the person (issue: fine-tuning) means walking slower when pulled back and faster when
 pushed: 0.4 m/s slower and 0.3 m/s faster than the clip's 0.9 m/s in the reactive feedback model.
@@ -17,7 +17,10 @@ turning (the person's twist): `--yaw-rates` turns the reference at each rate (ra
 episode.reference_yaw_rate, clip at rate 1) and measures the robot's own yaw rate; a policy
 pre-trained on a straight reference is not expected to follow, one pre-trained with a range of
 yaw rates should. `--anchors-per-cycle N` re-anchors the reference N times per stride
-(episode.anchors_per_cycle; default: the policy's own).
+(episode.anchors_per_cycle; default: the policy's own). `--hold-heading RAD` carries up to RAD of
+the reference-minus-robot heading error across each re-anchoring (episode.hold_heading_max_rad;
+default: the policy's own): with 0 every re-anchoring resets the turning reference's heading to
+the robot's, so the more re-anchorings per cycle, the less the reference ever gets ahead.
 
 Outputs in OUT_DIR: reference_speed.md (command, machine, device, wall time, table),
 reference_speed.png (forward speed and falls vs the reference speed; yaw rate and falls vs the
@@ -29,6 +32,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 import tempfile
 import time
@@ -54,6 +58,8 @@ def parse_args(argv=None):
                    help="reference yaw rates (rad/s, > 0 = left) to sweep at clip rate 1; none by default")
     p.add_argument("--anchors-per-cycle", type=int, default=None,
                    help="episode.anchors_per_cycle (>= 1; default: the policy's own)")
+    p.add_argument("--hold-heading", type=float, default=None,
+                   help="episode.hold_heading_max_rad (rad in [0, pi]; default: the policy's own)")
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode")
     p.add_argument("--seed", type=int, default=0)
@@ -64,6 +70,8 @@ def parse_args(argv=None):
         p.error("--episodes and --steps must be >= 1")
     if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
         p.error("--anchors-per-cycle must be >= 1")
+    if a.hold_heading is not None and not 0.0 <= a.hold_heading <= math.pi:
+        p.error("--hold-heading must be in [0, pi] rad")
     if not a.rates or min(a.rates) <= 0:
         p.error("--rates must be one or more values > 0")
     if not a.policy.is_file():
@@ -107,10 +115,13 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
-    if a.anchors_per_cycle is not None:  # another anchoring than the one the policy was trained with
-        pol = pol.replace(env_config=dataclasses.replace(pol.env_config, episode=dataclasses.replace(
-            pol.env_config.episode, anchors_per_cycle=a.anchors_per_cycle)))
-    pt.own_episode_settings(a, pol, ("anchors_per_cycle",))
+    # another anchoring or heading hold than the one the policy was trained with
+    given = {k: v for k, v in (("anchors_per_cycle", a.anchors_per_cycle), ("hold_heading_max_rad", a.hold_heading))
+             if v is not None}
+    pol = pol.replace(env_config=dataclasses.replace(pol.env_config, episode=dataclasses.replace(
+        pol.env_config.episode, **given)))
+    a.hold_heading_max_rad = a.hold_heading
+    pt.own_episode_settings(a, pol, ("anchors_per_cycle", "hold_heading_max_rad"))
     shown = pt.repo_path(a.policy)
     src_path = Path(pol.env_config.motion_file or default_clip_path())
     src = json.loads(src_path.read_text())
@@ -142,7 +153,7 @@ def main(argv=None) -> int:
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{shown}`; clip `{src_path.name}` played at each rate (FrameDuration / rate); "
              f"{a.episodes} episodes x {a.steps} control steps per rate, no perturbation, DR off, deterministic "
-             f"policy, seed {a.seed}, {a.anchors_per_cycle} re-anchoring(s) per cycle (experiments/reference_speed.py). Walking: reached the step limit at a mean "
+             f"policy, seed {a.seed}, {a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error (experiments/reference_speed.py). Walking: reached the step limit at a mean "
              "forward speed within 20% of the reference's.", "",
              "| rate | reference speed (m/s) | robot forward speed (m/s) | fell | episode length (steps) | walking |",
              "|---|---|---|---|---|---|"]
@@ -161,7 +172,8 @@ def main(argv=None) -> int:
     (a.out_dir / "reference_speed.md").write_text("\n".join(lines))
     (a.out_dir / "reference_speed.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "policy": shown,
-         "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "anchors_per_cycle": a.anchors_per_cycle, "rows": rows,
+         "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "anchors_per_cycle": a.anchors_per_cycle,
+         "hold_heading_max_rad": a.hold_heading_max_rad, "rows": rows,
          "yaw_rows": yaw_rows}, indent=2))
     print(f"wrote {a.out_dir / 'reference_speed.md'} ({wall:.0f} s)")
     return 0

@@ -311,8 +311,17 @@ def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
                     "--out-dir", out, *flag)
         assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
         assert json.loads((out / "reference_speed.json").read_text())["anchors_per_cycle"] == want
-    r = _script("reference_speed.py", "--tiny", "--anchors-per-cycle", "0", "--out-dir", tmp_path / "x")
-    assert r.returncode == 2 and "--anchors-per-cycle" in r.stderr and not (tmp_path / "x").exists()
+        assert json.loads((out / "reference_speed.json").read_text())["hold_heading_max_rad"] == 0.0  # the policies' own
+    out = tmp_path / "rs_hold"  # the heading hold likewise: the policy's own unless given
+    r = _script("reference_speed.py", "--tiny", "--policy", two, "--rates", "1.0", "--yaw-rates", "--hold-heading", "0.3",
+                "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((out / "reference_speed.json").read_text())
+    assert res["hold_heading_max_rad"] == 0.3 and res["anchors_per_cycle"] == 2
+    assert "keeping up to 0.3 rad of heading error" in (out / "reference_speed.md").read_text()
+    for bad in (["--anchors-per-cycle", "0"], ["--hold-heading", "4"]):
+        r = _script("reference_speed.py", "--tiny", *bad, "--out-dir", tmp_path / "x")
+        assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
 
 def test_mirror_probe_tiny(tmp_path):
