@@ -1,7 +1,8 @@
 """How well could a base policy follow the person if its reference were commanded perfectly?
 
     python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
-        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--mirror] [--net] [--episodes 100] [--steps 165]
+        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--hold-heading RAD] [--mirror] [--net]
+        [--episodes 100] [--steps 165]
         [--seed 0] [--out-dir DIR] [--tiny]
 
 The residual stage can command the base's reference (env.episode.reference_command: the clip's
@@ -16,6 +17,9 @@ deterministic policy, the residual preset's feedback forces) of
 `--force-cap N` caps the hand's force at N newtons (perturb.feedback_force_n = [N, N]; default:
 the residual preset's 30 N), as the residual runs with a lower cap do. `--anchors-per-cycle 2`
 re-anchors the reference twice per cycle (episode.anchors_per_cycle); unset, the base's own.
+`--hold-heading RAD` keeps up to RAD of the reference-minus-robot heading error across each
+re-anchoring (episode.hold_heading_max_rad); unset, the base's own. With 0 a yaw command is reset
+at every re-anchoring, so with two per cycle it can barely turn the reference.
 `--mirror` adds the base's mirror image M_a pi(M_o s) (mjx_guidedog/mirror.py), alone and with the
 same oracle commands (the command is the env's input, so the mirror image gets it unchanged): in a
 left-right symmetric env its twist-left column is the base's twist-right one and back, so where
@@ -44,6 +48,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -71,6 +76,8 @@ def parse_args(argv=None):
                    help="the hand's force cap (N; default: the residual preset's feedback_force_n)")
     p.add_argument("--anchors-per-cycle", type=int, default=None,
                    help="episode.anchors_per_cycle (>= 1; default: the policy's own)")
+    p.add_argument("--hold-heading", type=float, default=None,
+                   help="episode.hold_heading_max_rad (rad in [0, pi]; default: the policy's own)")
     p.add_argument("--mirror", action="store_true", help="also the base's mirror image, alone and with the oracle")
     p.add_argument("--net", action="store_true", help="also every row's motion net of the base's force-free twin")
     p.add_argument("--episodes", type=int, default=None)
@@ -81,6 +88,8 @@ def parse_args(argv=None):
     pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
         p.error("--anchors-per-cycle must be >= 1")
+    if a.hold_heading is not None and not 0.0 <= a.hold_heading <= math.pi:
+        p.error("--hold-heading must be in [0, pi] rad")
     if a.force_cap is not None and not a.force_cap > 0:
         p.error("--force-cap must be > 0 (N)")
     if a.episodes < 1 or a.steps < 40:
@@ -153,14 +162,15 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
-    pt.own_episode_settings(a, pol, ("anchors_per_cycle",))  # the anchoring the base was trained with
+    a.hold_heading_max_rad = a.hold_heading
+    pt.own_episode_settings(a, pol, ("anchors_per_cycle", "hold_heading_max_rad"))  # as the base was trained
     cfg = residual_env(dr=False)
     if a.force_cap is not None:
         cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(a.force_cap,) * 2))
     cap = cfg.perturb.feedback_force_n[1]
     cfg = dataclasses.replace(cfg, episode=dataclasses.replace(
         cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates),
-        anchors_per_cycle=a.anchors_per_cycle))
+        anchors_per_cycle=a.anchors_per_cycle, hold_heading_max_rad=a.hold_heading_max_rad))
     if a.mirror:  # start phases whose mirror images (half a cycle on) are drawn as often
         cfg = pt.whole_cycle_starts(cfg)
     env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)
@@ -188,7 +198,7 @@ def main(argv=None) -> int:
              f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
              f"Policy `{pt.repo_path(a.policy)}`; {a.episodes} episodes of {a.steps} control steps: 1 s walking, then "
              f"up to 4 s of one reactive feedback intent (the residual preset's forces, capped at {cap:g} N, DR off, "
-             f"{a.anchors_per_cycle} re-anchoring(s) per cycle, "
+             f"{a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error, "
              f"start phase {'uniform over the whole cycle' if a.mirror else 'the env default'}, deterministic "
              f"policy, seed {a.seed}, the same episodes for every row). Command ranges: clip rate {a.rates[0]:g}-"
              f"{a.rates[1]:g}, yaw rate {a.yaw_rates[0]:+g} to {a.yaw_rates[1]:+g} rad/s; the oracle gives the "
@@ -213,7 +223,7 @@ def main(argv=None) -> int:
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
          "policy": pt.repo_path(a.policy), "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rates": a.rates,
          "yaw_rates": a.yaw_rates, "gains": a.gains, "force_cap_n": cap, "anchors_per_cycle": a.anchors_per_cycle,
-         "net_of_base_twin": a.net, "results": results}, indent=2))
+         "hold_heading_max_rad": a.hold_heading_max_rad, "net_of_base_twin": a.net, "results": results}, indent=2))
     print(f"wrote {a.out_dir / 'command_oracle.md'} ({wall:.0f} s)")
     return 0
 

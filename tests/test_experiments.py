@@ -298,7 +298,7 @@ def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
                 "--out-dir", tmp_path / "co")
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((tmp_path / "co" / "command_oracle.json").read_text())
-    assert res["anchors_per_cycle"] == 2
+    assert res["anchors_per_cycle"] == 2 and res["hold_heading_max_rad"] == 0.0  # the policy's own
     # --mirror: the mirror image alone and with the oracle's commands, a different policy in the same episodes
     res = res["results"]
     assert set(res) == {"base", "oracle x1", "mirror image", "mirror image oracle x1"}
@@ -358,17 +358,18 @@ def test_command_oracle_tiny(tmp_path):
     assert "Command: `python experiments/command_oracle.py --tiny" in md and len(_rows(md)) == 3
     assert _png_ok(out / "command_oracle.png")
     # --net: every row's motion net of the base alone in the force-free twin of the same episodes
-    r = _script("command_oracle.py", "--tiny", "--net", "--out-dir", tmp_path / "net")
+    r = _script("command_oracle.py", "--tiny", "--net", "--hold-heading", "0.3", "--out-dir", tmp_path / "net")
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     net = json.loads((tmp_path / "net" / "command_oracle.json").read_text())
-    assert net["net_of_base_twin"] and net["results"]["base"]["along_command"] == res["base"]["along_command"]
-    shown = [n for n in ("pull_back", "push_forward", "twist_left", "twist_right") if res["base"][f"{n}_episodes"]]
+    assert net["net_of_base_twin"] and net["hold_heading_max_rad"] == 0.3
+    base = net["results"]["base"]
+    shown = [n for n in ("pull_back", "push_forward", "twist_left", "twist_right") if base[f"{n}_episodes"]]
     assert shown and all(0.0 <= s["net_followed_rate"] <= 1.0 for s in net["results"].values())
     # the twin moved by itself, so the net differs from the raw motion
-    assert any(net["results"]["base"][f"{n}_net_along"] != res["base"][f"{n}_along"] for n in shown)
+    assert any(base[f"{n}_net_along"] != base[f"{n}_along"] for n in shown)
     assert "net of the base's twin" in (tmp_path / "net" / "command_oracle.md").read_text()
     for bad in (["--rates", "1.1", "1.2"], ["--yaw-rates", "0.1", "0.4"], ["--gains", "0"], ["--force-cap", "0"],
-                ["--anchors-per-cycle", "0"]):
+                ["--anchors-per-cycle", "0"], ["--hold-heading", "-0.1"]):
         r = _script("command_oracle.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
