@@ -571,3 +571,26 @@ def test_the_force_free_twin_has_the_same_episodes_without_the_force(base_policy
     np.testing.assert_array_equal(per["twin"]["intent"], per["force"]["intent"])
     np.testing.assert_array_equal(per["twin"]["start_clip_t"], per["force"]["start_clip_t"])
     assert np.all(np.asarray(per["twin"]["force"]) == 0) and np.all(np.asarray(per["force"]["force"])[have] > 0)
+
+
+@pytest.mark.parametrize("stage", ["residual", "finetune"])
+def test_the_stages_on_a_base_take_its_reference_anchoring(base_policy, tmp_path, stage):
+    """A base trained with two re-anchorings per cycle and heading kept across them walks another
+    reference under the defaults, so --init carries its anchoring over; a --set still wins."""
+    from mjx_guidedog import train
+
+    actor, norm, meta = checkpoint.load_policy(base_policy)
+    meta["env"]["episode"].update(anchors_per_cycle=2, hold_heading_max_rad=0.3, anchor_phase=0.25)
+    two = tmp_path / "anchors2.msgpack"
+    checkpoint.save_policy(two, actor, norm, meta)
+
+    def episode(*extra):
+        _, cfg = train.resolve_config(train.build_parser().parse_args(["--stage", stage, "--init", str(two), *extra]))
+        return cfg.env.episode
+
+    ep = episode()
+    assert (ep.anchors_per_cycle, ep.hold_heading_max_rad, ep.anchor_phase) == (2, 0.3, 0.25)
+    ep = episode("--set", "env.episode.anchors_per_cycle=1", "--set", "env.episode.hold_heading_max_rad=0.0")
+    assert (ep.anchors_per_cycle, ep.hold_heading_max_rad, ep.anchor_phase) == (1, 0.0, 0.25)
+    _, cfg = train.resolve_config(train.build_parser().parse_args(["--stage", stage, "--init", str(base_policy)]))
+    assert cfg.env.episode.anchors_per_cycle == 1 and cfg.env.episode.hold_heading_max_rad == 0.0  # a default base

@@ -87,8 +87,8 @@ def default_preset() -> str:
 
 
 def apply_cli(cfg, args):
-    if args.init is not None:
-        cfg = dataclasses.replace(cfg, init=str(args.init))
+    if args.init is not None:  # the base's reference anchoring too (a --set, applied later, still wins)
+        cfg = dataclasses.replace(cfg, init=str(args.init), env=pretrained.with_base_anchoring(cfg.env, args.init))
     if getattr(args, "classifier", None) is not None:
         cfg = dataclasses.replace(cfg, classifier=str(args.classifier))
     if args.perturb is not None:

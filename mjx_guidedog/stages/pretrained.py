@@ -63,6 +63,21 @@ def load(path: str | Path) -> Pretrained:
     return Pretrained(pol.params, norm, None, None, pol.env_config, pol.obs_dim, str(path))
 
 
+# How the base's reference is re-anchored to the robot (EpisodeConfig): a base trained with two
+# re-anchorings per cycle and heading kept across them walks another reference under the defaults
+# (turning on command -+0.07 rad/s instead of -0.35 / +0.34 with the heading kept, experiments/
+# results/pretrain_gpu_h200_mirror_yaw_anchors2/reference_speed_hold03/), so the stages on top
+# of it take these from the base unless a --set names them.
+REFERENCE_ANCHORING = ("anchor_phase", "anchors_per_cycle", "hold_heading_max_rad")
+
+
+def with_base_anchoring(env_cfg, init: str | Path):
+    """env_cfg with the base policy's (at `init`) REFERENCE_ANCHORING episode settings."""
+    base = policy_lib.load(init).env_config.episode
+    return dataclasses.replace(env_cfg, episode=dataclasses.replace(
+        env_cfg.episode, **{k: getattr(base, k) for k in REFERENCE_ANCHORING}))
+
+
 def _pad_rows(kernel, at: int, extra: int):
     """Insert `extra` zero rows at row `at` of a (..., in, out) kernel."""
     pad = jnp.zeros(kernel.shape[:-2] + (extra, kernel.shape[-1]), kernel.dtype)
