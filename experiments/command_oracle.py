@@ -2,8 +2,7 @@
 
     python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
         [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--hold-heading RAD] [--mirror] [--net]
-        [--episodes 100] [--steps 165]
-        [--seed 0] [--out-dir DIR] [--tiny]
+        [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
 
 The residual stage can command the base's reference (env.episode.reference_command: the clip's
 rate and yaw rate) as well as correct its joint actions. Before training a residual to do that,

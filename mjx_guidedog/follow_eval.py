@@ -28,7 +28,11 @@ same first second, so the pair differs only by the force), and per intent the me
 minus the twin's (`<intent>_net_along`) and `net_followed_rate`, the fraction of episodes whose net
 is > 0. Why: a base that speeds up by itself after the first second (the two-anchor H200 base,
 +0.29 m/s with no force, experiments/results/command_oracle/mirror_yaw_anchors2_cap0001_mirror/)
-scores every push forward as followed and every pull back as not, whatever the force did.
+scores every push forward as followed and every pull back as not, whatever the force did. Each
+controller's own twin: for a deployable one (base, fine-tuned, residual reading the classifier or
+its decoder) the twin is the same robot with no hand. A diagnostic that reads the intent from the
+simulator (the residual's intent_oracle) still acts on it in its twin, so its net is the force's
+part alone; experiments/command_oracle.py --net nets every row against the base's twin instead.
 Random-push episodes (600 steps, pushes as in training): the imitation return and the fall rate,
 which the follow behaviour must not cost.
 """
