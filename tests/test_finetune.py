@@ -541,7 +541,7 @@ def test_follow_net_rows_subtract_the_force_free_twin():
     per = {"feedback_steps": np.array([0, 5, 9, 4]), "force": np.array([0.0, 3.0, 4.0, 2.0]),
            "along_command": np.array([0.0, -0.1, 0.3, 0.2]), "followed": np.array([False, False, True, True]),
            "intent": np.array([0, 0, 1, 1]), "episode_length": np.array([60] * 4), "fall_cause": np.array([-1] * 4)}
-    # the twin moved +0.2 / +0.5 / +0.1 by itself (the speed-up of a base after the first second)
+    # the twin's own motion along the command: -0.3 (a base speeding up after the first second), +0.5, +0.1
     twin = {"feedback_steps": np.array([0, 5, 9, 4]), "along_command": np.array([0.0, -0.3, 0.5, 0.1])}
     s = follow_eval.follow_summary(per, 60, unaided=twin)
     assert s["followed_rate"] == 2 / 3  # raw: the pull back "failed", both pushes "followed"
