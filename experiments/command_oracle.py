@@ -47,7 +47,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -73,10 +72,7 @@ def parse_args(argv=None):
     p.add_argument("--gains", type=float, nargs="+", default=None, help="oracle command scales in (0, 1]")
     p.add_argument("--force-cap", type=float, default=None,
                    help="the hand's force cap (N; default: the residual preset's feedback_force_n)")
-    p.add_argument("--anchors-per-cycle", type=int, default=None,
-                   help="episode.anchors_per_cycle (>= 1; default: the policy's own)")
-    p.add_argument("--hold-heading", type=float, default=None,
-                   help="episode.hold_heading_max_rad (rad in [0, pi]; default: the policy's own)")
+    pt.add_anchoring_args(p)
     p.add_argument("--mirror", action="store_true", help="also the base's mirror image, alone and with the oracle")
     p.add_argument("--net", action="store_true", help="also every row's motion net of the base's force-free twin")
     p.add_argument("--episodes", type=int, default=None)
@@ -85,10 +81,7 @@ def parse_args(argv=None):
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
     pt.fill_unset(a, TINY if a.tiny else FULL)
-    if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
-        p.error("--anchors-per-cycle must be >= 1")
-    if a.hold_heading is not None and not 0.0 <= a.hold_heading <= math.pi:
-        p.error("--hold-heading must be in [0, pi] rad")
+    pt.check_anchoring_args(p, a)
     if a.force_cap is not None and not a.force_cap > 0:
         p.error("--force-cap must be > 0 (N)")
     if a.episodes < 1 or a.steps < 40:
@@ -161,8 +154,7 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
-    a.hold_heading_max_rad = a.hold_heading
-    pt.own_episode_settings(a, pol, ("anchors_per_cycle", "hold_heading_max_rad"))  # as the base was trained
+    pt.own_episode_settings(a, pol, pt.ANCHORING_FLAGS)  # as the base was trained
     cfg = residual_env(dr=False)
     if a.force_cap is not None:
         cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(a.force_cap,) * 2))

@@ -152,6 +152,25 @@ def repo_path(path: Path) -> str:
     return os.path.relpath(full, REPO) if full.is_relative_to(REPO) else str(path)
 
 
+ANCHORING_FLAGS = ("anchors_per_cycle", "hold_heading_max_rad")  # add_anchoring_args' episode fields
+
+
+def add_anchoring_args(p) -> None:
+    """--anchors-per-cycle and --hold-heading, stored under their episode field names (unset: None,
+    for own_episode_settings to fill with the policy's own)."""
+    p.add_argument("--anchors-per-cycle", type=int, default=None,
+                   help="episode.anchors_per_cycle (>= 1; default: the policy's own)")
+    p.add_argument("--hold-heading", dest="hold_heading_max_rad", type=float, default=None,
+                   help="episode.hold_heading_max_rad (rad in [0, pi]; default: the policy's own)")
+
+
+def check_anchoring_args(p, a) -> None:
+    if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
+        p.error("--anchors-per-cycle must be >= 1")
+    if a.hold_heading_max_rad is not None and not 0.0 <= a.hold_heading_max_rad <= math.pi:
+        p.error("--hold-heading must be in [0, pi] rad")
+
+
 def own_episode_settings(args, pol, names) -> None:
     """Fill each of `names` left unset (None) in `args` with the policy's own
     env_config.episode value. Why: a probe of a base trained with, e.g., two re-anchorings per

@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import tempfile
 import time
@@ -56,10 +55,7 @@ def parse_args(argv=None):
     p.add_argument("--rates", type=float, nargs="+", default=None, help="reference playback rates (1 = the clip)")
     p.add_argument("--yaw-rates", type=float, nargs="*", default=None,
                    help="reference yaw rates (rad/s, > 0 = left) to sweep at clip rate 1; none by default")
-    p.add_argument("--anchors-per-cycle", type=int, default=None,
-                   help="episode.anchors_per_cycle (>= 1; default: the policy's own)")
-    p.add_argument("--hold-heading", type=float, default=None,
-                   help="episode.hold_heading_max_rad (rad in [0, pi]; default: the policy's own)")
+    pt.add_anchoring_args(p)
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode")
     p.add_argument("--seed", type=int, default=0)
@@ -68,10 +64,7 @@ def parse_args(argv=None):
     pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.episodes < 1 or a.steps < 1:
         p.error("--episodes and --steps must be >= 1")
-    if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
-        p.error("--anchors-per-cycle must be >= 1")
-    if a.hold_heading is not None and not 0.0 <= a.hold_heading <= math.pi:
-        p.error("--hold-heading must be in [0, pi] rad")
+    pt.check_anchoring_args(p, a)
     if not a.rates or min(a.rates) <= 0:
         p.error("--rates must be one or more values > 0")
     if not a.policy.is_file():
@@ -116,12 +109,10 @@ def main(argv=None) -> int:
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
     # another anchoring or heading hold than the one the policy was trained with
-    given = {k: v for k, v in (("anchors_per_cycle", a.anchors_per_cycle), ("hold_heading_max_rad", a.hold_heading))
-             if v is not None}
+    given = {k: getattr(a, k) for k in pt.ANCHORING_FLAGS if getattr(a, k) is not None}
     pol = pol.replace(env_config=dataclasses.replace(pol.env_config, episode=dataclasses.replace(
         pol.env_config.episode, **given)))
-    a.hold_heading_max_rad = a.hold_heading
-    pt.own_episode_settings(a, pol, ("anchors_per_cycle", "hold_heading_max_rad"))
+    pt.own_episode_settings(a, pol, pt.ANCHORING_FLAGS)
     shown = pt.repo_path(a.policy)
     src_path = Path(pol.env_config.motion_file or default_clip_path())
     src = json.loads(src_path.read_text())
