@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     a.out_dir.mkdir(parents=True, exist_ok=True)
     plot(results, a.out_dir / "command_oracle.png")
     lines = ["# Following with a perfectly commanded reference (oracle)", "",
-             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}`; {a.episodes} episodes of {a.steps} control steps: 1 s walking, then "
              f"up to 4 s of one reactive feedback intent (the residual preset's forces, capped at {cap:g} N, DR off, "
              f"{a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error, "

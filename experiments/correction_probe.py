@@ -388,7 +388,7 @@ def main(argv=None) -> int:
                 if a.source is None else f"the deltas of `{pt.repo_path(a.from_json)}` (not searched again)")
     kind = "constant" if a.basis == "constant" else "stride-phase-locked"
     lines = [f"# What a {kind} correction of the residual's size can do (open-loop probe)", "",
-             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             *pt.run_header(machine, device, wall),
              f"Base `{pt.repo_path(Path(init))}`, env of `{pt.repo_path(a.run)}` (feedback force {cap[0]:g}-{cap[1]:g} N, "
              f"the person's arm filter {env_cfg.perturb.feedback_arm_tau_s} s, DR off). Correction: scale "
              f"{a.scale:g} x delta[intent] ({a.basis} basis) added to the base's action while the feedback acts (the "

@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     a.out_dir.mkdir(parents=True, exist_ok=True)
     plot(results, a.caps, a.out_dir / "feedback_tolerance.png")
     lines = ["# Feedback-force tolerance of pre-trained policies", "",
-             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             *pt.run_header(machine, device, wall),
              f"{a.episodes} episodes per point of {a.steps} control steps ({a.steps * 0.033:.1f} s): 1 s walking, "
              "then up to 4 s of one reactive feedback intent (follow_eval.follow_env_config), the handle force "
              f"capped at the cap; the person's arm filter {arm_tau:g} s (perturb.feedback_arm_tau_s; 0 = unfiltered); "

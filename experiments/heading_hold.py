@@ -131,7 +131,7 @@ def main(argv=None) -> int:
     a.out_dir.mkdir(parents=True, exist_ok=True)
     plot(results, a.bounds, a.out_dir / "heading_hold.png")
     lines = ["# Policies under a reference that keeps its heading error", "",
-             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             *pt.run_header(machine, device, wall),
              f"{a.episodes} episodes per point of up to {a.steps} control steps ({a.steps * 0.033:.1f} s), "
              f"perturbation {a.perturb}, DR {'on' if a.dr else 'off'}, the clip at rate 1 and straight, deterministic "
              f"policy, the same episodes (seed {a.seed}) for every policy and bound. Bound: "

@@ -199,7 +199,6 @@ def plot(results: dict, png: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     from mjx_guidedog.metrics import save_figure
 
@@ -260,7 +259,7 @@ def main(argv=None) -> int:
     plot(results, a.out_dir / "intent_probe.png")
     bins = [f"{lo:g}-{hi:g} s" for lo, hi in zip(BINS_S[:-1], BINS_S[1:])]
     lines = ["# Which feedback is it? What the residual's candidate inputs say about the intent", "",
-             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}` alone (deterministic) through {a.episodes} follow-evaluation episodes "
              f"of {a.steps} control steps (1 s walking, then up to 4 s of one reactive feedback intent; the residual "
              f"preset's forces, the person's arm filter {cfg.perturb.feedback_arm_tau_s:g} s (0 = unfiltered), DR off, seed {a.seed}). Samples: every step of a standing episode, labelled by the intent while it "

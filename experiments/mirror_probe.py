@@ -209,7 +209,7 @@ def main(argv=None) -> int:
     plot(sym, clip_asym.tolist(), rows, a.out_dir / "mirror_probe.png")
     act_s, jnt_s = sym["action"], sym["joint_angle"]
     lines = ["# The walking base's gait against its mirror image", "",
-             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}`; {E} episodes x {a.steps} control steps, no perturbation, DR off, "
              f"deterministic, seed {a.seed} (experiments/mirror_probe.py). Limit cycle: the least-squares fit of "
              f"{HARMONICS} Fourier harmonics of the clip's stride phase ({env.clip_duration:.3f} s stride) to the steps "

@@ -145,6 +145,12 @@ def command_line() -> str:
     return "python " + " ".join(shlex.quote(a) for a in [os.path.relpath(sys.argv[0], REPO)] + sys.argv[1:])
 
 
+def run_header(machine: str, device: str, wall: float) -> list[str]:
+    """The result page's opening lines under its title: the command that made it, the machine and
+    JAX device it ran on, and its wall time (s), so every figure on the page names its run."""
+    return [f"Command: `{command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", ""]
+
+
 def repo_path(path: Path) -> str:
     """`path` relative to the checkout when inside it (how result pages name their inputs,
     whatever the working directory), else as given."""

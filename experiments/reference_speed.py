@@ -141,7 +141,7 @@ def main(argv=None) -> int:
     a.out_dir.mkdir(parents=True, exist_ok=True)
     plot(rows, yaw_rows, a.out_dir / "reference_speed.png")
     lines = ["# A pre-trained policy on its reference clip played at other rates", "",
-             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             *pt.run_header(machine, device, wall),
              f"Policy `{shown}`; clip `{src_path.name}` played at each rate (FrameDuration / rate); "
              f"{a.episodes} episodes x {a.steps} control steps per rate, no perturbation, DR off, deterministic "
              f"policy, seed {a.seed}, {a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error (experiments/reference_speed.py). Walking: reached the step limit at a mean "

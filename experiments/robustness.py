@@ -241,7 +241,7 @@ def main(argv=None) -> int:
                 "`--tiny`, smoke-preset runs trained for seconds, which fall within a few steps). They show that "
                 "the sweep runs, not how robust trained policies are; the full sweep needs the GPU-trained runs "
                 "(`python experiments/robustness.py` after `python experiments/paper_tables.py --preset gpu`).**\n")
-    md = [f"# Robustness: success rate vs human gait force gain and vs push magnitude\n",
+    md = ["# Robustness: success rate vs human gait force gain and vs push magnitude\n",
           "Beyond the paper (it reports returns under one force level). Success = the episode reaches the "
           f"time limit of {a.steps} control steps without a fall.\n{note}",
           f"Command: `{pt.command_line()}`\n",

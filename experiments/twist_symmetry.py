@@ -1,7 +1,7 @@
 """Is the twist left / twist right difference the gait's or the env's?
 
     python experiments/twist_symmetry.py [--policy PATH] [--run RESIDUAL_RUN] [--episodes 200]
-        [--steps 165] [--anchor-phase P] [--anchors-per-cycle N] [--models follow arm0 constant3 constant0] [--seed 0]
+        [--steps 165] [--anchor-phase P] [--anchors-per-cycle N] [--hold-heading RAD] [--models follow arm0 constant3 constant0] [--seed 0]
         [--phase-profile] [--out-dir DIR] [--tiny]
 
 The correction probe (results/correction_probe) finds twist left and twist right unequal on every
@@ -22,8 +22,9 @@ it), in four force models:
 reference at phase P of the clip's cycle instead of at its wrap (episode.anchor_phase). The clip's
 mirror image is the clip half a cycle later, so a difference that comes from where the anchor
 sits swaps sides at P = 0.5. `--anchors-per-cycle N` re-anchors N times per cycle, from P on (2 is
-a mirror-symmetric set). Both default to the base policy's own (1 and 0 for the bases trained
-before episode.anchors_per_cycle existed).
+a mirror-symmetric set). `--hold-heading RAD` keeps up to RAD of the reference's heading error
+across each re-anchoring (episode.hold_heading_max_rad). All three default to the base policy's own
+(1, 0 and 0 rad for the bases trained before those fields existed), not the residual run's.
 
 It also runs a standing robot (action 0, the default pose; at least 64 episodes) under a constant
 3 N twist. There the yaw after 4 s under twist left should be minus that under twist right: the
@@ -79,9 +80,7 @@ def parse_args(argv=None):
     p.add_argument("--anchor-phase", type=float, default=None,
                    help="episode.anchor_phase: where in the cycle the reference is re-anchored ([0, 1); "
                         "default: the policy's own)")
-    p.add_argument("--anchors-per-cycle", type=int, default=None,
-                   help="episode.anchors_per_cycle: re-anchorings per cycle, from --anchor-phase (2: a mirror-symmetric "
-                        "set; default: the policy's own)")
+    pt.add_anchoring_args(p)  # --anchors-per-cycle (from --anchor-phase on), --hold-heading
     p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="force models to run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--phase-profile", action="store_true",
@@ -96,8 +95,7 @@ def parse_args(argv=None):
         p.error(f"--run: {a.run} has no config.json (a --stage residual run directory)")
     if a.anchor_phase is not None and not 0.0 <= a.anchor_phase < 1.0:
         p.error("--anchor-phase must be in [0, 1) (a fraction of the clip's cycle)")
-    if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
-        p.error("--anchors-per-cycle must be >= 1")
+    pt.check_anchoring_args(p, a)
     if a.episodes < 4:
         p.error("--episodes must be >= 4")
     if a.steps < 40:
@@ -146,14 +144,15 @@ BINS = 8  # onset-phase bins of the profile
 
 def anchors_text(a) -> str:
     """The re-anchoring phases as the md files name them: "0", "0.5", "0 + k/2"."""
-    return f"{a.anchor_phase:g}" + (f" + k/{a.anchors_per_cycle}" if a.anchors_per_cycle > 1 else "")
+    return (f"{a.anchor_phase:g}" + (f" + k/{a.anchors_per_cycle}" if a.anchors_per_cycle > 1 else "")
+            + (f", keeping up to {a.hold_heading_max_rad:g} rad of heading error" if a.hold_heading_max_rad else ""))
 
 
 def run_fields(a, machine: str, device: str, wall: float) -> dict:
     """The JSON fields both outputs share: command, machine, inputs, sizes, the anchoring."""
     return {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
             "policy": pt.repo_path(a.policy), "run": pt.repo_path(a.run), "episodes": a.episodes, "steps": a.steps,
-            "seed": a.seed, "anchor_phase": a.anchor_phase, "anchors_per_cycle": a.anchors_per_cycle}
+            "seed": a.seed, "anchor_phase": a.anchor_phase, **{f: getattr(a, f) for f in pt.ANCHORING_FLAGS}}
 
 
 def phase_profile(follow_cfg, pol, episodes: int, steps: int, seed: int) -> dict:
@@ -240,7 +239,7 @@ def plot_profile(res: dict, png: Path) -> None:
 def write_profile(a, res: dict, follow_cfg, wall: float, machine: str, device: str) -> None:
     num = lambda x: "n/a" if x != x else f"{x:+.3f}"
     lines = ["# Twist left against twist right in paired episodes over the whole stride", "",
-             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}`; env of `{pt.repo_path(a.run)}` (constant 3 N twist from 1 s for "
              f"{(a.steps - 30) / 30:.1f} s, DR off, start phase uniform over the cycle, reference re-anchored at phase "
              f"{anchors_text(a)}); {a.episodes} episodes of {a.steps} steps, seed {a.seed}, each run three times: "
@@ -289,11 +288,11 @@ def main(argv=None) -> int:
     pol = policy_lib.load(a.policy)
     # unset, the anchoring is the one the base was trained with (a base trained with two anchors
     # per cycle would walk a different reference under one)
-    pt.own_episode_settings(a, pol, ("anchor_phase", "anchors_per_cycle"))
+    pt.own_episode_settings(a, pol, ("anchor_phase", *pt.ANCHORING_FLAGS))
     follow_cfg = follow_eval.follow_env_config(env_cfg, a.steps)
     follow_cfg = dataclasses.replace(follow_cfg, episode=dataclasses.replace(follow_cfg.episode,
                                                                              anchor_phase=a.anchor_phase,
-                                                                             anchors_per_cycle=a.anchors_per_cycle))
+                                                                             **{f: getattr(a, f) for f in pt.ANCHORING_FLAGS}))
     if a.phase_profile:
         res = phase_profile(follow_cfg, pol, a.episodes, a.steps, a.seed)
         write_profile(a, res, follow_cfg, time.time() - t0, machine, device)
@@ -312,7 +311,7 @@ def main(argv=None) -> int:
     wall = time.time() - t0
     num = lambda x: "n/a" if x is None or x != x else f"{x:+.3f}"
     lines = ["# Twist left against twist right: the base and its mirror image in the same episodes", "",
-             f"Command: `{pt.command_line()}`", "", f"Machine: {machine}. Device: {device}. Wall time: {wall:.0f} s.", "",
+             *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}`; env of `{pt.repo_path(a.run)}` (follow evaluation: 1 s walking, "
              f"then 4 s of one intent; DR off; reference re-anchored at phase {anchors_text(a)} of its cycle; {a.episodes} episodes of {a.steps} steps per row, seed {a.seed}, the same "
              "episodes in every row). In a symmetric env the mirror image's twist-left column equals the base's "

@@ -70,7 +70,6 @@ File format (`.npz`, version 1; `save_dataset` / `load_dataset`):
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import time
 import zipfile

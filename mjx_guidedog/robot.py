@@ -103,8 +103,8 @@ def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str, path: str, requir
 
 def robot_spec(model: mujoco.MjModel, path: str | Path | None = None) -> RobotSpec:
     path = str(path or paths.scene_xml())
-    B, J, S, G, A = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_SITE,
-                     mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_ACTUATOR)
+    B, J, S, G = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_SITE,
+                  mujoco.mjtObj.mjOBJ_GEOM)
     jids = [_id(model, J, n, path) for n in JOINT_NAMES]
     act = np.full(12, -1)
     for a in range(model.nu):

@@ -27,7 +27,6 @@ Design choices (see README "Environment"):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import flax.struct
