@@ -328,8 +328,6 @@ def test_mjx_matches_c_mujoco_for_the_same_torques(plain_env):
 def test_reference_state_initialisation():
     """episode.reference_init_prob = 1: the episode starts in the reference pose and velocities
     (feet on the ground, the anchored reference equal to the robot), so every term is ~1 at reset."""
-    import dataclasses
-
     from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
 
     env = GuideDogEnv(EnvConfig(episode=EpisodeConfig(reference_init_prob=1.0)))

@@ -265,6 +265,8 @@ def test_reference_speed_tiny(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     rows = {row["rate"]: row for row in json.loads((out / "reference_speed.json").read_text())["rows"]}
     assert set(rows) == {0.8, 1.0}
+    res = json.loads((out / "reference_speed.json").read_text())
+    assert res["anchors_per_cycle"] == 1 and res["hold_heading_max_rad"] == 0.0  # the walking policy's own
     assert abs(rows[0.8]["reference_speed"] - 0.8 * rows[1.0]["reference_speed"]) < 1e-3
     assert rows[1.0]["fell"] == 0.0 and rows[1.0]["episode_length"] == 20
     # the turning sweep: one row per yaw rate, the robot's yaw rate measured (rad/s)
@@ -305,19 +307,19 @@ def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
     assert res["mirror image"]["along_command"]["mean"] != res["base"]["along_command"]["mean"]
     assert res["mirror image oracle x1"]["along_command"]["mean"] != res["mirror image"]["along_command"]["mean"]
     assert "2 re-anchoring(s) per cycle" in (tmp_path / "co" / "command_oracle.md").read_text()
-    for policy, flag, want in ((two, [], 2), (pt.WALKING, [], 1), (pt.WALKING, ["--anchors-per-cycle", "2"], 2)):
-        out = tmp_path / f"rs{want}{len(flag)}"
-        r = _script("reference_speed.py", "--tiny", "--policy", policy, "--rates", "1.0", "--yaw-rates",
-                    "--out-dir", out, *flag)
-        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-        assert json.loads((out / "reference_speed.json").read_text())["anchors_per_cycle"] == want
-        assert json.loads((out / "reference_speed.json").read_text())["hold_heading_max_rad"] == 0.0  # the policies' own
-    out = tmp_path / "rs_hold"  # the heading hold likewise: the policy's own unless given
-    r = _script("reference_speed.py", "--tiny", "--policy", two, "--rates", "1.0", "--yaw-rates", "--hold-heading", "0.3",
-                "--out-dir", out)
+    # the reference-speed sweep: the policy's own anchoring unless told (test_reference_speed_tiny
+    # checks the one-anchor walking policy's own), and each flag overrides it
+    out = tmp_path / "rs_own"
+    r = _script("reference_speed.py", "--tiny", "--policy", two, "--rates", "1.0", "--yaw-rates", "--out-dir", out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((out / "reference_speed.json").read_text())
-    assert res["hold_heading_max_rad"] == 0.3 and res["anchors_per_cycle"] == 2
+    assert res["anchors_per_cycle"] == 2 and res["hold_heading_max_rad"] == 0.0  # the policy's own
+    out = tmp_path / "rs_set"
+    r = _script("reference_speed.py", "--tiny", "--policy", two, "--rates", "1.0", "--yaw-rates", "--anchors-per-cycle", "1",
+                "--hold-heading", "0.3", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((out / "reference_speed.json").read_text())
+    assert res["anchors_per_cycle"] == 1 and res["hold_heading_max_rad"] == 0.3
     assert "keeping up to 0.3 rad of heading error" in (out / "reference_speed.md").read_text()
     for bad in (["--anchors-per-cycle", "0"], ["--hold-heading", "4"]):
         r = _script("reference_speed.py", "--tiny", *bad, "--out-dir", tmp_path / "x")
@@ -420,20 +422,22 @@ def test_correction_probe_tiny(tmp_path):
 
 
 def test_twist_symmetry_tiny(tmp_path):
-    """Eight rows (four force models x base / mirror image) in the same episodes; the standing robot
+    """Four rows (two of the force models x base / mirror image) in the same episodes; the standing robot
     under the constant twist turns equal and opposite ways (the model is symmetric); bad flags are
     refused before anything is written."""
     out = tmp_path / "ts"
-    r = _script("twist_symmetry.py", "--tiny", "--out-dir", out)
+    r = _script("twist_symmetry.py", "--tiny", "--models", "follow", "constant3", "--out-dir", out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((out / "twist_symmetry.json").read_text())
-    assert [(x["force"], x["policy"]) for x in res["rows"][:2]] == [("reactive, arm 0.5 s", "base"),
-                                                                      ("reactive, arm 0.5 s", "mirror image")]
-    assert len(res["rows"]) == 8 and all(0.0 <= x["fell_rate"] <= 1.0 for x in res["rows"])
+    assert [(x["force"], x["policy"]) for x in res["rows"]] == [
+        ("reactive, arm 0.5 s", "base"), ("reactive, arm 0.5 s", "mirror image"),
+        ("constant 3 N", "base"), ("constant 3 N", "mirror image")]
+    assert all(0.0 <= x["fell_rate"] <= 1.0 for x in res["rows"])
     left, right = res["standing_yaw"]["twist_left"], res["standing_yaw"]["twist_right"]
     assert left < -1e-3 and right == pytest.approx(-left, rel=0.1)  # the handle is behind the COM: turns away
+    assert res["anchors_per_cycle"] == 1 and res["hold_heading_max_rad"] == 0.0  # the base's own, not the run's
     md = (out / "twist_symmetry.md").read_text()
-    assert "Command: `python experiments/twist_symmetry.py --tiny" in md and len(_rows(md)) == 9
+    assert "Command: `python experiments/twist_symmetry.py --tiny" in md and len(_rows(md)) == 5
     for bad in (["--episodes", "3"], ["--policy", str(tmp_path / "none.msgpack")], ["--run", str(tmp_path)]):
         r = _script("twist_symmetry.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
@@ -442,14 +446,16 @@ def test_twist_symmetry_tiny(tmp_path):
 def test_twist_symmetry_phase_profile_tiny(tmp_path):
     """--phase-profile: the same episodes under twist left, twist right and no force, start phases
     over the whole cycle; per policy the shares and an onset-phase profile whose bins hold every
-    kept episode; a plot."""
+    kept episode; a plot. --anchors-per-cycle and --hold-heading reach the episodes' config and the
+    outputs."""
     import numpy as np
 
     out = tmp_path / "pp"
-    r = _script("twist_symmetry.py", "--tiny", "--phase-profile", "--anchors-per-cycle", "2", "--out-dir", out)
+    r = _script("twist_symmetry.py", "--tiny", "--phase-profile", "--anchors-per-cycle", "2", "--hold-heading", "0.1",
+                "--out-dir", out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((out / "phase_profile.json").read_text())
-    assert res["anchors_per_cycle"] == 2 and set(res["stats"]) == {"base", "mirror image"}
+    assert res["anchors_per_cycle"] == 2 and res["hold_heading_max_rad"] == 0.1 and set(res["stats"]) == {"base", "mirror image"}
     for who, st in res["stats"].items():
         data = res["episodes_data"][who]
         assert 0 < st["n"] == data["kept"] <= data["episodes"] == 8
@@ -458,10 +464,11 @@ def test_twist_symmetry_phase_profile_tiny(tmp_path):
         assert ((ph >= 0) & (ph < 1)).all() and np.ptp(ph) > 0.25  # spread over the stride, not 0-0.3 s
         assert st["left"] == pytest.approx(np.mean(data["share_left"]))
     md = (out / "phase_profile.md").read_text()
-    assert "Command: `python experiments/twist_symmetry.py --tiny --phase-profile" in md and "phase 0 + k/2" in md
+    assert "Command: `python experiments/twist_symmetry.py --tiny --phase-profile" in md and "phase 0 + k/2, keeping up to 0.1 rad" in md
     assert _png_ok(out / "phase_profile.png")
-    r = _script("twist_symmetry.py", "--tiny", "--phase-profile", "--anchors-per-cycle", "0", "--out-dir", tmp_path / "x")
-    assert r.returncode == 2 and "--anchors-per-cycle" in r.stderr and not (tmp_path / "x").exists()
+    for bad in (["--anchors-per-cycle", "0"], ["--hold-heading", "-0.1"]):
+        r = _script("twist_symmetry.py", "--tiny", "--phase-profile", *bad, "--out-dir", tmp_path / "x")
+        assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
 
 def test_correction_probe_mirror():

@@ -452,14 +452,21 @@ def test_follow_fall_rate_counts_against_the_time_limit():
 
 @pytest.fixture(scope="module")
 def smoke_runs(tmp_path_factory, base_policy):
-    """One CLI smoke run of each fine-tuning stage on the small base policy: {stage: (dir, result)}."""
+    """One CLI smoke run of each fine-tuning stage on the small base policy: {stage: (dir, result)}.
+    The two run side by side: each is mostly XLA compilation, one core's work, and CI has two."""
     root = tmp_path_factory.mktemp("smoke")
+    procs = {stage: subprocess.Popen([sys.executable, "-m", "mjx_guidedog.train", "--stage", stage, "--preset", "smoke",
+                                      "--init", str(base_policy), "--workdir", str(root / stage)], env=ENV,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for stage in ("finetune", "residual")}
     out = {}
-    for stage in ("finetune", "residual"):
-        wd = root / stage
-        out[stage] = wd, subprocess.run([sys.executable, "-m", "mjx_guidedog.train", "--stage", stage, "--preset", "smoke",
-                                         "--init", str(base_policy), "--workdir", str(wd)], env=ENV,
-                                        capture_output=True, text=True, timeout=1500)
+    try:
+        for stage, proc in procs.items():
+            so, se = proc.communicate(timeout=1500)
+            out[stage] = root / stage, subprocess.CompletedProcess(proc.args, proc.returncode, so, se)
+    finally:
+        for proc in procs.values():
+            proc.kill()  # no-op for a finished one; a hung one must not outlive the session
     return out
 
 
