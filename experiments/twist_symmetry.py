@@ -143,7 +143,8 @@ BINS = 8  # onset-phase bins of the profile
 
 
 def anchors_text(a) -> str:
-    """The re-anchoring phases as the md files name them: "0", "0.5", "0 + k/2"."""
+    """The re-anchoring phases as the md files name them ("0", "0.5", "0 + k/2"), and the heading
+    hold (rad) when there is one."""
     return (f"{a.anchor_phase:g}" + (f" + k/{a.anchors_per_cycle}" if a.anchors_per_cycle > 1 else "")
             + (f", keeping up to {a.hold_heading_max_rad:g} rad of heading error" if a.hold_heading_max_rad else ""))
 
