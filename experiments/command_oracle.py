@@ -161,7 +161,7 @@ def main(argv=None) -> int:
     cap = cfg.perturb.feedback_force_n[1]
     cfg = dataclasses.replace(cfg, episode=dataclasses.replace(
         cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates),
-        anchors_per_cycle=a.anchors_per_cycle, hold_heading_max_rad=a.hold_heading_max_rad))
+        **pt.anchoring_settings(a)))
     if a.mirror:  # start phases whose mirror images (half a cycle on) are drawn as often
         cfg = pt.whole_cycle_starts(cfg)
     env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)

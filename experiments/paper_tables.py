@@ -170,6 +170,12 @@ def add_anchoring_args(p) -> None:
                    help="episode.hold_heading_max_rad (rad in [0, pi]; default: the policy's own)")
 
 
+def anchoring_settings(a) -> dict:
+    """{episode field: value} of add_anchoring_args' flags in `a` (after own_episode_settings: the
+    settings the episodes run with), for dataclasses.replace of an EpisodeConfig and for the JSON."""
+    return {f: getattr(a, f) for f in ANCHORING_FLAGS}
+
+
 def check_anchoring_args(p, a) -> None:
     if a.anchors_per_cycle is not None and a.anchors_per_cycle < 1:
         p.error("--anchors-per-cycle must be >= 1")

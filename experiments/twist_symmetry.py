@@ -153,7 +153,7 @@ def run_fields(a, machine: str, device: str, wall: float) -> dict:
     """The JSON fields both outputs share: command, machine, inputs, sizes, the anchoring."""
     return {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
             "policy": pt.repo_path(a.policy), "run": pt.repo_path(a.run), "episodes": a.episodes, "steps": a.steps,
-            "seed": a.seed, "anchor_phase": a.anchor_phase, **{f: getattr(a, f) for f in pt.ANCHORING_FLAGS}}
+            "seed": a.seed, "anchor_phase": a.anchor_phase, **pt.anchoring_settings(a)}
 
 
 def phase_profile(follow_cfg, pol, episodes: int, steps: int, seed: int) -> dict:
@@ -293,7 +293,7 @@ def main(argv=None) -> int:
     follow_cfg = follow_eval.follow_env_config(env_cfg, a.steps)
     follow_cfg = dataclasses.replace(follow_cfg, episode=dataclasses.replace(follow_cfg.episode,
                                                                              anchor_phase=a.anchor_phase,
-                                                                             **{f: getattr(a, f) for f in pt.ANCHORING_FLAGS}))
+                                                                             **pt.anchoring_settings(a)))
     if a.phase_profile:
         res = phase_profile(follow_cfg, pol, a.episodes, a.steps, a.seed)
         write_profile(a, res, follow_cfg, time.time() - t0, machine, device)
