@@ -2,7 +2,6 @@
 (gloo collectives) against one process with 4 devices, and the train CLI as a 2-process job."""
 
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -10,10 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from subprocess_env import ENV
 
 CHECK = Path(__file__).with_name("distributed_check.py")
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1",
-       "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])}
 
 
 def _free_port() -> int:

@@ -12,21 +12,17 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import pytest
+from subprocess_env import ENV
 
 REPO = Path(__file__).resolve().parents[1]
 EXP = REPO / "experiments"
-CACHE = Path(tempfile.gettempdir()) / "mjx_guidedog_test_jax_cache"  # the one test_train_cli.py uses
-ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(CACHE),
-       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "PYTHONUNBUFFERED": "1"}
 VARIANTS = ("none", "gait", "random", "both")
 SEEDS = (0, 1)
 EVAL_STEPS = "50"  # the smoke policy falls within ~10 steps: longer episodes would only cost time
@@ -60,7 +56,7 @@ def tiny(tmp_path_factory):
     sets = [x for kv in pt.TINY["sets"] for x in ("--set", kv)]
     r = subprocess.run([sys.executable, "-m", "mjx_guidedog.train", "--stage", "pretrain", "--preset", "smoke",
                         "--workdir", str(smoke), "--perturb", "both", *sets],
-                       env={**ENV, "XLA_FLAGS": os.environ.get("XLA_FLAGS") or pt.TINY_XLA_FLAGS},
+                       env=ENV,
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     runs = root / "runs"

@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -22,10 +20,8 @@ from mjx_guidedog.agents import networks as nets
 from mjx_guidedog.agents import normalizer as nz
 from mjx_guidedog.agents.redq import REDQ, REDQConfig
 from mjx_guidedog.env import EnvConfig
+from subprocess_env import ENV
 
-CACHE = Path(tempfile.gettempdir()) / "mjx_guidedog_test_jax_cache"
-ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(CACHE),
-       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "PYTHONUNBUFFERED": "1"}
 
 
 @pytest.fixture(scope="module")

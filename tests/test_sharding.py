@@ -2,19 +2,18 @@
 XLA_FLAGS must be set before JAX starts)."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from subprocess_env import ENV
 
 
 @pytest.fixture(scope="module")
 def report():
     r = subprocess.run([sys.executable, str(Path(__file__).with_name("sharding_check.py"))],
-                       capture_output=True, text=True, timeout=1800, env={**os.environ, "PYTHONUNBUFFERED": "1",
-                            "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])})
+                       capture_output=True, text=True, timeout=1800, env=ENV)
     assert r.returncode == 0, r.stderr[-3000:]
     line = [l for l in r.stdout.splitlines() if l.startswith("RESULT ")][-1]
     return json.loads(line[len("RESULT "):])

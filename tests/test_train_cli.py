@@ -3,21 +3,14 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import pytest
+from subprocess_env import ENV  # one compile cache: the resumed process reuses the first one's iteration
 
-# Subprocesses share one persistent compilation cache: the resumed process reuses the compiled
-# iteration of the first instead of compiling again (JAX compilation dominates on 2 CPU cores).
-CACHE = Path(tempfile.gettempdir()) / "mjx_guidedog_test_jax_cache"
-ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(CACHE),
-       "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "PYTHONUNBUFFERED": "1"}
 CMD = [sys.executable, "-m", "mjx_guidedog.train", "--stage", "pretrain", "--preset", "smoke"]
 
 
