@@ -7,7 +7,8 @@ sharded workers).
   `experiments/paper_tables.py --tiny` uses (TINY_XLA_FLAGS). These tests run a pipeline end to end
   (files written, flags refused, a resumed run equal to its uninterrupted twin, two processes equal
   to one), each comparison between programs compiled with the same flags, and the flags cut their
-  compile time by roughly half (cold: test_command_oracle_tiny 216 -> 92 s on the 2-core dev CPU).
+  compile time by roughly half (cold, on the 2-core dev CPU: test_command_oracle_tiny alone
+  216 -> 92 s; the whole suite from a fresh clone 110 -> 72 min).
   The in-process tests keep XLA's defaults: some compare two different programs step by step
   through contacts (test_env's reference-rate test), where another summation order moves a foot to
   the other side of a contact threshold (measured: at -O0 its rewards part by 4.5e-4 at the third

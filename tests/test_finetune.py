@@ -23,7 +23,6 @@ from mjx_guidedog.env import EnvConfig
 from subprocess_env import ENV
 
 
-
 @pytest.fixture(scope="module")
 def base_policy(tmp_path_factory):
     """A small pre-trained-format policy bundle (fresh actor, hidden 32 x 32, 160-D obs)."""
