@@ -259,14 +259,14 @@ def test_reference_speed_tiny(tmp_path):
     out = tmp_path / "rs"
     r = _script("reference_speed.py", "--tiny", "--out-dir", out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    rows = {row["rate"]: row for row in json.loads((out / "reference_speed.json").read_text())["rows"]}
-    assert set(rows) == {0.8, 1.0}
     res = json.loads((out / "reference_speed.json").read_text())
+    rows = {row["rate"]: row for row in res["rows"]}
+    assert set(rows) == {0.8, 1.0}
     assert res["anchors_per_cycle"] == 1 and res["hold_heading_max_rad"] == 0.0  # the walking policy's own
     assert abs(rows[0.8]["reference_speed"] - 0.8 * rows[1.0]["reference_speed"]) < 1e-3
     assert rows[1.0]["fell"] == 0.0 and rows[1.0]["episode_length"] == 20
     # the turning sweep: one row per yaw rate, the robot's yaw rate measured (rad/s)
-    (yaw,) = json.loads((out / "reference_speed.json").read_text())["yaw_rows"]
+    (yaw,) = res["yaw_rows"]
     assert yaw["yaw_rate_ref"] == 0.4 and abs(yaw["yaw_rate"]) < 5.0 and yaw["summary"]["settings"]["reference_yaw_rate"] == 0.4
     md = (out / "reference_speed.md").read_text()
     assert "Command: `python experiments/reference_speed.py --tiny" in md and len(_rows(md)) == 5
