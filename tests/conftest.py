@@ -8,6 +8,13 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import pytest  # noqa: E402
+from subprocess_env import FAST_COMPILE_XLA_FLAGS  # noqa: E402
+
+# The in-process tests compile with the subprocess tests' flags (XLA's CPU backend without LLVM's
+# optimisation passes) unless XLA_FLAGS is set: XLA reads them once, when the first jax backend
+# starts, which no test has done yet at this point. Measured on the 2-core dev CPU, cold cache:
+# test_finetune's four in-process residual trainers 538 s with XLA's defaults, 330 s with these.
+os.environ.setdefault("XLA_FLAGS", FAST_COMPILE_XLA_FLAGS)
 
 
 @pytest.fixture(scope="session")

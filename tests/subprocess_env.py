@@ -9,10 +9,11 @@ sharded workers).
   to one), each comparison between programs compiled with the same flags, and the flags cut their
   compile time by roughly half (cold, on the 2-core dev CPU: test_command_oracle_tiny alone
   216 -> 92 s; the whole suite from a fresh clone 110 -> 72 min).
-  The in-process tests keep XLA's defaults: some compare two different programs step by step
-  through contacts (test_env's reference-rate test), where another summation order moves a foot to
-  the other side of a contact threshold (measured: at -O0 its rewards part by 4.5e-4 at the third
-  step, by 2e-7 with the defaults).
+  conftest.py sets the same flags for the in-process tests. A test that compares two different
+  programs step by step through contacts must keep their physics together (test_env's
+  reference-rate test hands one env's physics to the other after every step): another summation
+  order moves a foot to the other side of a contact threshold (measured: at -O0 the two envs'
+  rewards part by 4.5e-4 at the third step when left to run apart, by 2e-7 with XLA's defaults).
 """
 
 from __future__ import annotations

@@ -348,7 +348,11 @@ def test_reference_state_initialisation():
 def test_reference_rate_equals_the_clip_played_at_that_rate(tmp_path):
     """episode.reference_rate = (r, r) is the clip with its frames r times as fast (FrameDuration / r):
     the same observations (future frames, histories) and rewards (with the reference velocities x r)
-    step by step, from the reference state at matching start phases; a range draws a rate per episode."""
+    step by step, from the reference state at matching start phases; a range draws a rate per episode.
+    The two envs are two compiled programs: after every step the second gets the first's physics
+    (MJX data and the control pipeline's state), so that only the references they add can differ.
+    Left to run apart, another summation order moves a foot across a contact threshold within a
+    few steps (measured with the suite's XLA flags, -O0: rewards 4.5e-4 apart at the third step)."""
     import dataclasses
     import json
 
@@ -368,6 +372,10 @@ def test_reference_rate_equals_the_clip_played_at_that_rate(tmp_path):
     sb = jax.jit(lambda k: env_b.reset(k, start_phase=t0 / r))(jax.random.PRNGKey(0))
     step_a, step_b = jax.jit(env_a.step), jax.jit(env_b.step)
     act = jax.jit(lambda s: _replay_action(env_a, s))
+    physics = ("filt", "prev_target", "action_hist", "sensor_ring", "sensor_hist", "torque", "torque_last",
+               "handle_force")
+    resync = jax.jit(lambda b, a: b.replace(pipeline_state=a.pipeline_state, info={**b.info, "env": b.info["env"].replace(
+        **{f: getattr(a.info["env"], f) for f in physics})}))
     compared = 0
     while compared < 20:  # until the open-loop replay falls (then the auto-reset phases differ)
         np.testing.assert_allclose(sa.obs, sb.obs, atol=2e-4)
@@ -378,6 +386,7 @@ def test_reference_rate_equals_the_clip_played_at_that_rate(tmp_path):
         compared += 1
         if float(sa.done):
             break
+        sb = resync(sb, sa)
     assert compared >= 5
     # a range: one rate per episode, inside it
     env_c = GuideDogEnv(EnvConfig(episode=EpisodeConfig(reference_rate=(0.6, 1.2))))
