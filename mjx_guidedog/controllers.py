@@ -82,16 +82,39 @@ def push_window(ring, feat, done):
     return jnp.where((done > 0)[..., None, None], 0.0, ring)
 
 
-def compose(a_base, delta, prob, scale: float, gate: bool):
+# (rate, yaw) reference command per feedback intent, in the env's normalised [-1, 1] command units
+# (GuideDogEnv.command_values): pull back -> the slowest clip rate, push forward -> the fastest,
+# twist left / right -> the largest yaw rate that way
+INTENT_COMMANDS = ((-1.0, 0.0), (1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+
+
+def intent_command(intent_probs, gain: float):
+    """(..., 2) the reference command the intent decoder's probabilities (..., 5: none, pull back,
+    push forward, twist left, twist right) ask for: gain x the expected INTENT_COMMANDS row ("none"
+    asks for none). The residual stage's intent_command prior."""
+    return gain * intent_probs[..., 1:] @ jnp.asarray(INTENT_COMMANDS, intent_probs.dtype)
+
+
+def compose(a_base, delta, prob, scale: float, gate: bool, command_prior=None):
     """Final action: the base action plus the scaled correction, gated by P(human) when `gate`.
     A correction with 12 + 2 entries also carries a reference command (the env's
     episode.reference_command), gated the same way: with no human force (P ~ 0) the command is 0,
-    the clip as recorded."""
+    the clip as recorded. `command_prior` (..., 2), if given, is added to the correction's command
+    before the gate (intent_command: the residual learns what to add to it)."""
     g = prob[..., None] if gate else 1.0
     a = jnp.clip(a_base + scale * g * delta[..., :12], -1.0, 1.0)
     if delta.shape[-1] > 12:
-        a = jnp.concatenate([a, jnp.clip(g * delta[..., 12:], -1.0, 1.0)], -1)
+        cmd = delta[..., 12:] if command_prior is None else delta[..., 12:] + command_prior
+        a = jnp.concatenate([a, jnp.clip(g * cmd, -1.0, 1.0)], -1)
     return a
+
+
+def residual_action(a_base, delta, prob, intent, scale: float, gate: bool, command_gain: float = 0.0):
+    """The residual stage's applied action (training and evaluation alike): compose with, for
+    command_gain > 0, the intent decoder's command (intent_command of `intent`, (..., 5)) as the
+    prior the residual's command entries are added to."""
+    prior = intent_command(intent, command_gain) if command_gain else None
+    return compose(a_base, delta, prob, scale, gate, prior)
 
 
 def correction_size(a, a_base):
@@ -153,13 +176,14 @@ class ResidualController:
 
     def __init__(self, env, base_actor, base_norm, residual_actor_net, residual_params, residual_norm,
                  classifier: ClassifierHook, scale: float, gate: bool = True, use_residual: bool = True,
-                 obs_window: int = 0, intent_params=None, intent_oracle: bool = False):
+                 obs_window: int = 0, intent_params=None, intent_oracle: bool = False, intent_command_gain: float = 0.0):
         self.env = env
         self.base_actor, self.base_norm = base_actor, base_norm
         self.net, self.params, self.norm = residual_actor_net, residual_params, residual_norm
         self.classifier, self.scale, self.gate, self.use_residual = classifier, scale, gate, use_residual
         self.obs_window = int(obs_window)
         self.intent_params, self.intent_oracle = intent_params, intent_oracle
+        self.intent_command_gain = float(intent_command_gain)
 
     def init(self, num_envs):
         ring = None
@@ -183,12 +207,12 @@ class ResidualController:
 
     def act(self, carry, state, key):
         prob = state.info["env"].classifier
-        res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob, carry[1],
-                                               intent_input(self.intent_params, carry[1], state, self.intent_oracle))
+        intent = intent_input(self.intent_params, carry[1], state, self.intent_oracle)
+        res_obs, a_base = residual_observation(self.base_actor, self.base_norm, state.obs, prob, carry[1], intent)
         if not self.use_residual:
             return a_base
         delta = nets.deterministic_action(self.net, self.params, nz.normalize(self.norm, res_obs))
-        return compose(a_base, delta, prob, self.scale, self.gate)
+        return residual_action(a_base, delta, prob, intent, self.scale, self.gate, self.intent_command_gain)
 
     def observe(self, carry, state):
         cls_carry, ring = carry
@@ -205,8 +229,7 @@ class IntentCommandController(PolicyController):
     from the perturbation state, which no deployed controller has: an upper bound for a residual
     that commands the reference."""
 
-    # (rate, yaw) command per intent: pull back, push forward, twist left, twist right
-    COMMANDS = ((-1.0, 0.0), (1.0, 0.0), (0.0, 1.0), (0.0, -1.0))
+    COMMANDS = INTENT_COMMANDS
 
     def __init__(self, env, policy, gain: float = 1.0):
         super().__init__(env, policy)

@@ -139,6 +139,34 @@ def test_gated_composition():
     np.testing.assert_allclose(compose(a_base, cmd, jnp.array([1.0]), 0.3, True)[:, :12], a_base + 0.3)
 
 
+def test_intent_command_prior():
+    """intent_command: the command the decoder's probabilities ask for is the expected
+    INTENT_COMMANDS row (none asks for nothing); residual_action adds it to the residual's command
+    entries before the gate and the clip, and leaves the joint correction as compose makes it."""
+    from mjx_guidedog.controllers import compose, intent_command, residual_action
+    from mjx_guidedog.stages import residual
+
+    probs = jnp.array([[1.0, 0, 0, 0, 0], [0, 1.0, 0, 0, 0], [0, 0, 0, 0, 1.0], [0.2, 0.1, 0.3, 0.4, 0.0]])
+    np.testing.assert_allclose(intent_command(probs, 1.0), [[0, 0], [-1, 0], [0, -1], [0.2, 0.4]], atol=1e-6)
+    np.testing.assert_allclose(intent_command(probs, 0.5)[3], [0.1, 0.2], atol=1e-6)
+    a_base = jnp.full((4, 12), 0.5)
+    delta = jnp.concatenate([jnp.ones((4, 12)), jnp.tile(jnp.array([[0.5, 0.5]]), (4, 1))], -1)
+    p = jnp.array([1.0, 1.0, 0.5, 0.0])
+    a = residual_action(a_base, delta, p, probs, 0.3, True, 1.0)
+    np.testing.assert_allclose(a[:, :12], compose(a_base, delta, p, 0.3, True)[:, :12])
+    np.testing.assert_allclose(a[:, 12:], [[0.5, 0.5], [-0.5, 0.5], [0.25, -0.25], [0.0, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(residual_action(a_base, 4 * delta, p, probs, 0.3, False, 1.0)[:, 12:],
+                               [[1, 1], [1, 1], [1, 1], [1, 1]])  # clipped to [-1, 1]
+    np.testing.assert_allclose(residual_action(a_base, delta, p, probs, 0.3, True, 0.0), compose(a_base, delta, p, 0.3, True))
+    smoke = residual.PRESETS["smoke"]
+    for bad in (dict(intent_command=1.0), dict(intent_command=1.0, obs_window=4, intent_hidden=8), dict(intent_command=-1.0)):
+        assert "intent_command" in dataclasses.replace(smoke, **bad).validate()
+    ep = dataclasses.replace(smoke.env.episode, reference_command=True)
+    ok = dataclasses.replace(smoke, env=dataclasses.replace(smoke.env, episode=ep), obs_window=4, intent_hidden=8,
+                             intent_command=1.0)
+    assert ok.validate() is None
+
+
 def test_handle_force_in_the_heading_frame():
     """A world force along +y on a robot heading +90 deg reads straight ahead; heading 180 deg,
     a world +x force reads as a pull back; the vertical part is dropped."""

@@ -10,7 +10,10 @@ argument). Per control step:
                                                                      obs_window K, the last K steps of
                                                                      the classifier's sensor features)
     action    = clip(a_base + residual_scale * p * delta, -1, 1)    (gated by p: a push, p ~ 0,
-                                                                     leaves the base policy alone)
+                                                                     leaves the base policy alone;
+                                                                     with reference_command 2 more
+                                                                     entries, clip(p * (delta_c +
+                                                                     intent_command prior)))
 Reward: the fine-tune terms of the paper (r_f torque, r_h torso height, weights 0.05 / 0.01 with
 the imitation terms at 0.45 / 0.04 / 0.2 / 0.15 / 0.1) plus a follow term r_follow =
 exp(-(|F_handle| / follow_scale_n)^2) (weight w_follow): the person's force at the handle, which
@@ -48,8 +51,8 @@ from ..agents import intent as intent_lib
 from ..agents import normalizer as nz
 from ..agents import replay
 from ..agents.redq import REDQ, REDQConfig, REDQState
-from ..controllers import (ClassifierHook, PolicyController, ResidualController, compose, correction_cost,
-                           correction_size, intent_input, push_window, residual_observation)
+from ..controllers import (ClassifierHook, PolicyController, ResidualController, correction_cost, correction_size,
+                           intent_input, push_window, residual_action, residual_observation)
 from ..env import FINETUNE_PERTURB, BatchedEnv, EnvConfig, EpisodeConfig, GuideDogEnv, RandomizationConfig, RewardConfig
 from ..env.guidedog import BASE_OBS_DIM, COMMAND_DIM
 from ..errors import GuidedogInputError
@@ -97,6 +100,15 @@ class ResidualConfig:
     # instead of the decoder's probabilities (the decoder still trains and is scored): whether a
     # residual that KNOWS the way learns to go that way. No deployed robot has this input.
     intent_oracle: bool = False
+    # gain of a reference-command prior from the intent decoder (env.episode.reference_command; 0 =
+    # none): the command the decoder's probabilities ask for (controllers.intent_command: the
+    # expected pull back -> slowest rate, push forward -> fastest, twist -> largest yaw rate that
+    # way) is added to the residual's own command entries, so the residual learns a correction to
+    # it instead of the whole mapping. Why: with the true intent this command alone goes the
+    # commanded way in 81-89% of the follow episodes on the GPU bases (command_oracle.py), while
+    # residuals that had the intent in their input and learned the command turned one way for
+    # every twist (57-65%, experiments/results/STAGE3_LOG.md).
+    intent_command: float = 0.0
     env: EnvConfig = EnvConfig()
     redq: REDQConfig = REDQConfig()
     train: LoopConfig = LoopConfig()
@@ -118,6 +130,8 @@ class ResidualConfig:
             return "intent_hidden must be >= 0, and > 0 only with obs_window > 0 (the steps it reads)"
         if self.intent_oracle and not self.intent_hidden:
             return "intent_oracle replaces the intent decoder's input: set intent_hidden > 0 too"
+        if self.intent_command < 0 or (self.intent_command and not (self.intent_hidden and self.env.episode.reference_command)):
+            return "intent_command must be >= 0, and > 0 only with intent_hidden > 0 and env.episode.reference_command"
         if self.redq.mirror_weight > 0:
             return "redq.mirror_weight is for the pretrain and finetune stages (the residual's input has no mirror image)"
         if not self.residual_scale > 0:
@@ -286,7 +300,8 @@ class ResidualTrainer(MeshParallel):
                 delta = self._uniform_actions(keys, self.act_dim)
             else:
                 delta = agent.explore_per_env(ts.agent.actor, nz.normalize(ts.norm, res_obs), keys)
-            a = compose(a_base, delta, prob, c.residual_scale, c.gate_by_classifier)
+            a = residual_action(a_base, delta, prob, intent_now, c.residual_scale, c.gate_by_classifier,
+                                c.intent_command)
             nxt = jax.vmap(env.step)(state, a)
             cls_carry, p_next = clf.env_stream_step(cls_params, cls_carry, env, nxt, self.features)
             nxt = clf.write_classifier(env, nxt, p_next)
@@ -376,7 +391,7 @@ class ResidualTrainer(MeshParallel):
         hook = ClassifierHook(cls_params, self.window, self.features)
         return ResidualController(env, self.base_actor, self.base_norm, self.agent.actor_net, actor, norm, hook,
                                   self.cfg.residual_scale, self.cfg.gate_by_classifier, use_residual,
-                                  self.cfg.obs_window, intent, self.cfg.intent_oracle)
+                                  self.cfg.obs_window, intent, self.cfg.intent_oracle, self.cfg.intent_command)
 
     def evaluate(self, ts: ResidualState, key) -> dict:
         """Imitation evaluation of base + residual under the training perturbation."""
@@ -532,7 +547,7 @@ def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None):
         return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
                                   tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier,
                                   obs_window=cfg.obs_window, intent_params=tree.get("intent"),
-                                  intent_oracle=cfg.intent_oracle)
+                                  intent_oracle=cfg.intent_oracle, intent_command_gain=cfg.intent_command)
 
     return cfg, make_controller
 
