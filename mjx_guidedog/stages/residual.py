@@ -107,7 +107,9 @@ class ResidualConfig:
     # it instead of the whole mapping. Why: with the true intent this command alone goes the
     # commanded way in 81-89% of the follow episodes on the GPU bases (command_oracle.py), while
     # residuals that had the intent in their input and learned the command turned one way for
-    # every twist (57-65%, experiments/results/STAGE3_LOG.md).
+    # every twist (57-65%, experiments/results/STAGE3_LOG.md). Measured so far: no gain (CPU,
+    # 300 k env steps: 60% net against 79% without it, the residual learned the one-way turn again;
+    # results/residual_cpu_mirror_yaw_anchors2_hold015_intent_command).
     intent_command: float = 0.0
     env: EnvConfig = EnvConfig()
     redq: REDQConfig = REDQConfig()
