@@ -229,8 +229,6 @@ class IntentCommandController(PolicyController):
     from the perturbation state, which no deployed controller has: an upper bound for a residual
     that commands the reference."""
 
-    COMMANDS = INTENT_COMMANDS
-
     def __init__(self, env, policy, gain: float = 1.0):
         super().__init__(env, policy)
         self.gain = gain
@@ -238,7 +236,7 @@ class IntentCommandController(PolicyController):
     def command(self, state):
         """(..., 2) reference command [rate, yaw] in [-1, 1] the intent asks for, 0 with no force."""
         fb = state.info["env"].perturb.feedback
-        return jnp.asarray(self.COMMANDS)[fb.intent] * (self.gain * fb.interval.active)[..., None]
+        return jnp.asarray(INTENT_COMMANDS)[fb.intent] * (self.gain * fb.interval.active)[..., None]
 
     def act(self, carry, state, key):
         return jnp.concatenate([super().act(carry, state, key), self.command(state)], -1)
