@@ -75,68 +75,70 @@ def _wrap(a):
 
 def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
     """jitted run(key) -> dict of (episodes,) arrays (see module doc)."""
+    return jax.jit(lambda key: follow_rollout(env, controller, episodes, steps, key))
 
-    def run(key):
-        k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
-        carry = controller.init(episodes)
-        z = jnp.zeros(episodes)
-        acc0 = dict(alive=jnp.ones(episodes, bool), n=z, force=z, along=z, intent=jnp.zeros(episodes, jnp.int32),
-                    length=z, ret=z, cause=jnp.full(episodes, -1, jnp.int32), corr_on=z, corr_off=z, n_off=z,
-                    decoded=z)
-        measure = hasattr(controller, "base_action")
-        decoder = getattr(controller, "intent_params", None) is not None
 
-        def body(c, k):
-            state, carry, acc = c
-            fb = state.info["env"].perturb.feedback
-            active = fb.interval.active & acc["alive"]
-            a = controller.act(carry, state, k)
-            corr = correction_size(a, controller.base_action(carry, state)) if measure else z
-            # the decoder's class of the window the action was chosen from (class 1 + intent)
-            hit = (jnp.argmax(controller.intent_probs(carry, state), -1) == fb.intent + 1) if decoder else z
-            nxt = jax.vmap(env.step)(state, a)
-            carry, nxt = controller.observe(carry, nxt)
-            # along-command motion, from the state the step ends in (before any auto-reset: the
-            # episode's own values; ended episodes stop accumulating)
-            v = nxt.pipeline_state.qvel[:, 0:2]
-            yaw = Q.yaw(nxt.pipeline_state.qpos[:, 3:7])
-            dv_cmd = fb.hand_vel - fb.ref_velocity
-            u = dv_cmd / jnp.maximum(jnp.linalg.norm(dv_cmd, axis=-1, keepdims=True), 1e-6)
-            lin = jnp.sum((v - fb.ref_velocity) * u, -1)
-            twist = (fb.intent == TWIST_LEFT) | (fb.intent == TWIST_RIGHT)
-            sign = jnp.where(fb.intent == TWIST_LEFT, 1.0, -1.0)
-            ang = sign * _wrap(yaw - fb.ref_yaw)
-            along = jnp.where(twist, ang, lin)
-            ok = active & (nxt.done == 0)  # the auto-reset state is another episode's
-            f = ok.astype(jnp.float32)
-            alive = acc["alive"]
-            off = alive & ~fb.interval.active  # up, no feedback acting: the correction's "free" steps
-            flags = jnp.stack([nxt.metrics[f"fail/{c}"] > 0 for c in FALL_CAUSES], -1)
-            failed = alive & jnp.any(flags, -1)  # a time-limit ending sets no fail/* flag
-            new = dict(
-                cause=jnp.where(failed, jnp.argmax(flags, -1).astype(jnp.int32), acc["cause"]),
-                n=acc["n"] + f, force=acc["force"] + f * nxt.metrics["handle_force"], along=acc["along"] + f * along,
-                intent=jnp.where(ok, fb.intent, acc["intent"]),
-                length=acc["length"] + alive, ret=acc["ret"] + alive * nxt.reward,
-                alive=alive & (nxt.done == 0),
-                corr_on=acc["corr_on"] + f * corr, corr_off=acc["corr_off"] + off * corr, n_off=acc["n_off"] + off,
-                decoded=acc["decoded"] + f * hit,
-            )
-            return (nxt, carry, new), None
+def follow_rollout(env: GuideDogEnv, controller, episodes: int, steps: int, key) -> dict:
+    """make_follow_eval's rollout, unjitted: to trace inside a caller's jit whose controller is
+    built from traced parameters (evaluate_controllers: one compile for many parameter sets)."""
+    k_reset, k_act = jax.random.split(key)
+    state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+    carry = controller.init(episodes)
+    z = jnp.zeros(episodes)
+    acc0 = dict(alive=jnp.ones(episodes, bool), n=z, force=z, along=z, intent=jnp.zeros(episodes, jnp.int32),
+                length=z, ret=z, cause=jnp.full(episodes, -1, jnp.int32), corr_on=z, corr_off=z, n_off=z,
+                decoded=z)
+    measure = hasattr(controller, "base_action")
+    decoder = getattr(controller, "intent_params", None) is not None
 
-        (_, _, acc), _ = jax.lax.scan(body, (state, carry, acc0), jax.random.split(k_act, steps))
-        n = jnp.maximum(acc["n"], 1.0)
-        out = dict(force=acc["force"] / n, along_command=acc["along"] / n, followed=(acc["along"] > 0) & (acc["n"] > 0),
-                   feedback_steps=acc["n"], intent=acc["intent"], episode_length=acc["length"], episode_return=acc["ret"],
-                   fall_cause=acc["cause"], start_clip_t=state.info["env"].t_ref0)
-        if measure:
-            out.update(correction_feedback=acc["corr_on"] / n, correction_free=acc["corr_off"] / jnp.maximum(acc["n_off"], 1.0))
-        if decoder:
-            out.update(intent_decoded=acc["decoded"] / n)
-        return out
+    def body(c, k):
+        state, carry, acc = c
+        fb = state.info["env"].perturb.feedback
+        active = fb.interval.active & acc["alive"]
+        a = controller.act(carry, state, k)
+        corr = correction_size(a, controller.base_action(carry, state)) if measure else z
+        # the decoder's class of the window the action was chosen from (class 1 + intent)
+        hit = (jnp.argmax(controller.intent_probs(carry, state), -1) == fb.intent + 1) if decoder else z
+        nxt = jax.vmap(env.step)(state, a)
+        carry, nxt = controller.observe(carry, nxt)
+        # along-command motion, from the state the step ends in (before any auto-reset: the
+        # episode's own values; ended episodes stop accumulating)
+        v = nxt.pipeline_state.qvel[:, 0:2]
+        yaw = Q.yaw(nxt.pipeline_state.qpos[:, 3:7])
+        dv_cmd = fb.hand_vel - fb.ref_velocity
+        u = dv_cmd / jnp.maximum(jnp.linalg.norm(dv_cmd, axis=-1, keepdims=True), 1e-6)
+        lin = jnp.sum((v - fb.ref_velocity) * u, -1)
+        twist = (fb.intent == TWIST_LEFT) | (fb.intent == TWIST_RIGHT)
+        sign = jnp.where(fb.intent == TWIST_LEFT, 1.0, -1.0)
+        ang = sign * _wrap(yaw - fb.ref_yaw)
+        along = jnp.where(twist, ang, lin)
+        ok = active & (nxt.done == 0)  # the auto-reset state is another episode's
+        f = ok.astype(jnp.float32)
+        alive = acc["alive"]
+        off = alive & ~fb.interval.active  # up, no feedback acting: the correction's "free" steps
+        flags = jnp.stack([nxt.metrics[f"fail/{c}"] > 0 for c in FALL_CAUSES], -1)
+        failed = alive & jnp.any(flags, -1)  # a time-limit ending sets no fail/* flag
+        new = dict(
+            cause=jnp.where(failed, jnp.argmax(flags, -1).astype(jnp.int32), acc["cause"]),
+            n=acc["n"] + f, force=acc["force"] + f * nxt.metrics["handle_force"], along=acc["along"] + f * along,
+            intent=jnp.where(ok, fb.intent, acc["intent"]),
+            length=acc["length"] + alive, ret=acc["ret"] + alive * nxt.reward,
+            alive=alive & (nxt.done == 0),
+            corr_on=acc["corr_on"] + f * corr, corr_off=acc["corr_off"] + off * corr, n_off=acc["n_off"] + off,
+            decoded=acc["decoded"] + f * hit,
+        )
+        return (nxt, carry, new), None
 
-    return jax.jit(run)
+    (_, _, acc), _ = jax.lax.scan(body, (state, carry, acc0), jax.random.split(k_act, steps))
+    n = jnp.maximum(acc["n"], 1.0)
+    out = dict(force=acc["force"] / n, along_command=acc["along"] / n, followed=(acc["along"] > 0) & (acc["n"] > 0),
+               feedback_steps=acc["n"], intent=acc["intent"], episode_length=acc["length"], episode_return=acc["ret"],
+               fall_cause=acc["cause"], start_clip_t=state.info["env"].t_ref0)
+    if measure:
+        out.update(correction_feedback=acc["corr_on"] / n, correction_free=acc["corr_off"] / jnp.maximum(acc["n_off"], 1.0))
+    if decoder:
+        out.update(intent_decoded=acc["decoded"] / n)
+    return out
 
 
 def follow_summary(per: dict, steps: int, unaided: dict | None = None) -> dict:
@@ -180,29 +182,50 @@ def follow_summary(per: dict, steps: int, unaided: dict | None = None) -> dict:
 def evaluate_controller(env_cfg: EnvConfig, make_controller, episodes: int = 100, follow_steps: int = 165,
                         push_steps: int = 600, seed: int = 0) -> dict:
     """Both evaluations for one controller. make_controller(env) -> controller."""
+    return evaluate_controllers(env_cfg, lambda env, _: make_controller(env), [None], episodes, follow_steps,
+                                push_steps, seed)[0]
+
+
+def evaluate_controllers(env_cfg: EnvConfig, make_controller, params_list, episodes: int = 100, follow_steps: int = 165,
+                         push_steps: int = 600, seed: int = 0, on_done=None) -> list[dict]:
+    """Both evaluations (follow with its force-free twin, then random pushes) for one controller
+    family at each parameter set in params_list: make_controller(env, params) -> controller, where
+    params is a pytree of arrays (traced: each of the three rollouts compiles once for the whole
+    list, e.g. a run's snapshots) or None. Every entry sees the same episodes (the same keys).
+    push_steps 0 skips the push episodes (their entry is then None). on_done(i, result) is called
+    after each entry (a progress bar)."""
     import time
 
     t0 = time.time()
-    print(f"follow evaluation: {episodes} feedback episodes x {follow_steps} steps and their force-free twins, then {episodes} push "
-          f"episodes x {push_steps} steps (one compile each; minutes on a CPU)", flush=True)
-    per_f = {}
-    for name, cfg in (("force", follow_env_config(env_cfg, follow_steps)),
-                      ("unaided", unaided_config(follow_env_config(env_cfg, follow_steps)))):
-        env_f = GuideDogEnv(cfg, num_envs=episodes)  # the same key for both: paired episodes
-        per_f[name] = jax.device_get(make_follow_eval(env_f, make_controller(env_f), episodes, follow_steps)(
-            jax.random.PRNGKey(seed)))
-    follow = follow_summary(per_f["force"], follow_steps, unaided=per_f["unaided"])
-    push_cfg = eval_env_config(env_cfg, push_steps, "random", dr=False)
-    env_p = GuideDogEnv(push_cfg, num_envs=episodes)
-    ctrl = make_controller(env_p)
-    run = make_follow_eval(env_p, ctrl, episodes, push_steps)  # no feedback: returns/lengths only
-    per = jax.device_get(run(jax.random.PRNGKey(seed + 1)))
-    push = summarize({"episode_return": per["episode_return"], "episode_length": per["episode_length"]})
-    push["fell_rate"] = float((np.asarray(per["episode_length"]) < push_steps).mean())
-    if "correction_free" in per:  # no feedback in these episodes: every step counts as "free"
-        push["correction"] = float(np.asarray(per["correction_free"]).mean())
+    print(f"follow evaluation: {episodes} feedback episodes x {follow_steps} steps and their force-free twins"
+          + (f", then {episodes} push episodes x {push_steps} steps" if push_steps else "")
+          + f" (one compile each; minutes on a CPU){f' for {len(params_list)} parameter sets' if len(params_list) > 1 else ''}",
+          flush=True)
+
+    def compiled(cfg, steps):
+        env = GuideDogEnv(cfg, num_envs=episodes)
+        return jax.jit(lambda params, key: follow_rollout(env, make_controller(env, params), episodes, steps, key))
+
+    f_cfg = follow_env_config(env_cfg, follow_steps)
+    run_force, run_free = compiled(f_cfg, follow_steps), compiled(unaided_config(f_cfg), follow_steps)
+    run_push = compiled(eval_env_config(env_cfg, push_steps, "random", dr=False), push_steps) if push_steps else None
+    out = []
+    for i, params in enumerate(params_list):
+        key = jax.random.PRNGKey(seed)  # the same key for the force and its twin: paired episodes
+        follow = follow_summary(jax.device_get(run_force(params, key)), follow_steps,
+                                unaided=jax.device_get(run_free(params, key)))
+        push = None
+        if run_push is not None:  # no feedback: returns/lengths only
+            per = jax.device_get(run_push(params, jax.random.PRNGKey(seed + 1)))
+            push = summarize({"episode_return": per["episode_return"], "episode_length": per["episode_length"]})
+            push["fell_rate"] = float((np.asarray(per["episode_length"]) < push_steps).mean())
+            if "correction_free" in per:  # no feedback in these episodes: every step counts as "free"
+                push["correction"] = float(np.asarray(per["correction_free"]).mean())
+        out.append({"follow": follow, "random_push": push})
+        if on_done is not None:
+            on_done(i, out[-1])
     print(f"follow evaluation done in {time.time() - t0:.0f} s", flush=True)
-    return {"follow": follow, "random_push": push}
+    return out
 
 
 def finite(tree):

@@ -476,10 +476,12 @@ def test_follow_fall_rate_counts_against_the_time_limit():
 @pytest.fixture(scope="module")
 def smoke_runs(tmp_path_factory, base_policy):
     """One CLI smoke run of each fine-tuning stage on the small base policy: {stage: (dir, result)}.
-    The two run side by side: each is mostly XLA compilation, one core's work, and CI has two."""
+    The two run side by side: each is mostly XLA compilation, one core's work, and CI has two. The
+    residual keeps a snapshot every 4 of its 8 iterations."""
     root = tmp_path_factory.mktemp("smoke")
+    extra = {"finetune": [], "residual": ["--set", "train.snapshot_every=4"]}
     procs = {stage: subprocess.Popen([sys.executable, "-m", "mjx_guidedog.train", "--stage", stage, "--preset", "smoke",
-                                      "--init", str(base_policy), "--workdir", str(root / stage)], env=ENV,
+                                      "--init", str(base_policy), "--workdir", str(root / stage), *extra[stage]], env=ENV,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for stage in ("finetune", "residual")}
     out = {}
@@ -550,6 +552,56 @@ def test_follow_compare_puts_the_three_policies_in_one_table(smoke_runs, base_po
     assert r.returncode == 2 and "different pre-trained policies" in r.stderr and not (tmp_path / "bad").exists()
     r = run("--residual", tmp_path, "--out-dir", tmp_path / "bad")
     assert r.returncode == 2 and "missing config.json" in r.stderr and not (tmp_path / "bad").exists()
+
+
+def test_snapshots_and_their_follow_evaluation(smoke_runs, tmp_path):
+    """train.snapshot_every=4 keeps the residual's final files at iterations 4 and 8 (the last one
+    holds the final parameters); experiments/follow_checkpoints.py evaluates every snapshot, the
+    final files and the base alone on the same episodes with the parameters as arguments of one
+    compiled rollout each, so the same parameters give the same numbers as the closure-built
+    controller of the stage's own report; a run with nothing to evaluate is refused in one line."""
+    import shutil
+
+    from mjx_guidedog import follow_eval
+    from mjx_guidedog.agents import classifier as clf
+    from mjx_guidedog.stages import offpolicy, pretrained, residual
+
+    res = smoke_runs["residual"][0]
+    snaps = sorted(p.name for p in (res / "snapshots").iterdir())
+    assert snaps == ["00000004", "00000008"]
+    trainer = residual.ResidualTrainer(residual.run_config(res), pretrained.load(residual.run_config(res).init),
+                                       clf.load_classifier(res / "classifier.msgpack"))
+    (t4, c4, m4), (t8, c8, m8), (tf, cf, mf) = (residual.load_trained(d, trainer)
+                                                for d in (res / "snapshots" / "00000004", res / "snapshots" / "00000008", res))
+    assert (m4["env_steps"], m4["iteration"], m8["env_steps"], mf["env_steps"]) == (128, 4, 256, 256)
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    assert same((t8, c8), (tf, cf)) and not same(t4, t8)
+    assert "snapshot_every" in offpolicy.LoopConfig(snapshot_every=-1).validate()
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "follow_checkpoints.py"
+    out = tmp_path / "fc"
+    run = lambda *args: subprocess.run([sys.executable, str(script), *map(str, args)], env=ENV,  # noqa: E731
+                                       capture_output=True, text=True, timeout=1500)
+    r = run(res, "--episodes", 2, "--out-dir", out)
+    assert r.returncode == 0, r.stderr[-3000:]
+    data = json.loads((out / "follow_checkpoints.json").read_text())
+    assert [row["label"] for row in data["rows"]] == ["base alone", "snapshot 4", "snapshot 8", "final"]
+    assert [row["env_steps"] for row in data["rows"][1:]] == [128, 256, 256]
+    assert data["results"]["snapshot 8"] == data["results"]["final"]
+    cfg, make = residual.load_run(res)
+    own = follow_eval.finite(follow_eval.evaluate_controller(cfg.env, make, 2, seed=cfg.seed))
+    got = data["results"]["final"]["random_push"]
+    assert np.isclose(got["episode_return"]["mean"], own["random_push"]["episode_return"]["mean"], rtol=1e-4, atol=1e-4)
+    assert got["episode_length"] == own["random_push"]["episode_length"]
+    md = (out / "follow_checkpoints.md").read_text()
+    assert md.count("| snapshot ") == 2 and "| final | 256 |" in md and "| base alone |" in md
+    assert (out / "follow_checkpoints.png").stat().st_size > 2000
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    shutil.copy(res / "config.json", empty)
+    r = run(empty, "--episodes", 2)
+    assert r.returncode == 2 and "train.snapshot_every" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (empty / "follow_checkpoints").exists()
 
 
 def test_mirror_weight_is_refused_where_there_is_no_mirror_image():

@@ -64,6 +64,12 @@ class LoopConfig:
     eval_steps: int = 600
     checkpoint_every: int = 100  # iterations
     checkpoint_buffer: bool = True  # include the replay buffer in checkpoints (exact resume)
+    # every this many iterations (0 = never) the stage's final files of that moment also go to
+    # snapshots/<iteration>/ with the env steps in their meta (policy.msgpack + agent.msgpack, about
+    # 10 MB at the default sizes; the residual's residual.msgpack + classifier.msgpack, 1.6 MB).
+    # Why: the orbax checkpoints keep only the last 3, and a follow score can peak mid-run
+    # (experiments/follow_checkpoints.py evaluates a residual run's snapshots)
+    snapshot_every: int = 0
     max_wall_s: float = 0.0  # stop (then evaluate and save as usual) after this wall time; 0 = off
     # Data parallelism over this many local devices (0 = all JAX sees): envs, replay buffer and
     # minibatches are split over a 1-D device mesh, gradients averaged (shard_map + pmean).
@@ -75,6 +81,8 @@ class LoopConfig:
             return "train.* sizes must be >= 1"
         if self.devices < 0:
             return "train.devices must be >= 0 (0 = all local devices)"
+        if self.snapshot_every < 0:
+            return "train.snapshot_every must be >= 0 (0 = no snapshots)"
         if self.critic_updates_per_iter < 0 or self.initial_random_steps < 0 or self.actor_warmup_env_steps < 0:
             return "train.critic_updates_per_iter, initial_random_steps and actor_warmup_env_steps must be >= 0"
         return None
@@ -399,6 +407,23 @@ def save_checkpoint(mgr, trainer: OffPolicyTrainer, ts: TrainState, iteration: i
     ckpt.save(mgr, iteration, state, meta)
 
 
+def save_snapshot(trainer: OffPolicyTrainer, ts: TrainState, run_dir: Path, iteration: int, stage_meta: dict) -> Path:
+    """The stage's final files as of this iteration in run_dir/snapshots/<iteration>/ (LoopConfig.
+    snapshot_every), written under a temporary name and renamed, so a snapshot directory is always
+    whole; a resumed run that reaches the same iteration again replaces it."""
+    import shutil
+
+    root = run_dir / "snapshots"
+    final, tmp = root / f"{iteration:08d}", root / f".{iteration:08d}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    trainer.save_final(ts, tmp, {**stage_meta, "env_steps": int(ts.env_steps), "updates": int(ts.updates),
+                                 "iteration": iteration})
+    shutil.rmtree(final, ignore_errors=True)
+    tmp.rename(final)
+    return final
+
+
 def restore_checkpoint(mgr, template: TrainState) -> tuple[TrainState, dict]:
     state, meta = ckpt.restore(mgr)
     with_buf = meta.get("with_buffer", True)
@@ -500,6 +525,8 @@ def train(trainer: OffPolicyTrainer, run_dir: Path, seed: int, stage_meta: dict,
             bar.update(l.insert_size)
             if iteration % l.checkpoint_every == 0:
                 save_checkpoint(mgr, trainer, ts, iteration, time.time() - t_start)
+            if l.snapshot_every and iteration % l.snapshot_every == 0 and primary:
+                save_snapshot(trainer, ts, run_dir, iteration, stage_meta)
         interrupted = distributed.any_process(stop["flag"])
         save_checkpoint(mgr, trainer, ts, iteration, time.time() - t_start)
         bar.close()

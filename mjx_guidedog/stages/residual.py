@@ -526,32 +526,54 @@ def run(cfg: ResidualConfig, run_dir: Path) -> int:
     return rc
 
 
-def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None):
-    """(cfg, make_controller) of a finished residual run directory: config.json, residual.msgpack and
-    the jointly trained classifier.msgpack (whose window and features it was trained with); the
-    base policy is read from the config's init. make_controller(env) -> ResidualController.
-    trainer: the run's own ResidualTrainer when the caller still has it (saves rebuilding the env
-    and the networks); only its shapes and the frozen base are used, the weights come from run_dir."""
+def run_config(run_dir: str | Path) -> ResidualConfig:
+    """The config of a residual run directory, or of one of its snapshots (snapshots/<iteration>/,
+    LoopConfig.snapshot_every), read from the run's config.json."""
     run_dir = Path(run_dir)
-    cfg = config_lib.from_dict(ResidualConfig, json.loads((run_dir / "config.json").read_text()))
-    cls_init = clf.load_classifier(run_dir / "classifier.msgpack")
-    if trainer is None:
-        trainer = ResidualTrainer(cfg, pretrained.load(cfg.init), cls_init)
+    for d in (run_dir, run_dir.parent.parent):
+        if (d / "config.json").is_file():
+            return config_lib.from_dict(ResidualConfig, json.loads((d / "config.json").read_text()))
+    raise GuidedogInputError(run_dir / "config.json", "not found (neither a residual run directory nor one of its snapshots)")
+
+
+def load_trained(run_dir: str | Path, trainer: ResidualTrainer) -> tuple[dict, dict, dict]:
+    """(tree, classifier params, meta) of a finished residual run directory or snapshot: the
+    residual.msgpack tree (actor, norm, intent) in the trainer's shapes and the jointly trained
+    classifier.msgpack's parameters."""
+    run_dir = Path(run_dir)
+    cfg = trainer.cfg
     k = jax.random.PRNGKey(0)
     template = {"actor": trainer.agent.init(k).actor, "norm": nz.init(trainer.res_obs_dim)}
     if cfg.intent_hidden:
         template["intent"] = intent_lib.init_params(k, cfg.obs_window, trainer.feat_dim, cfg.intent_hidden,
                                                     np.zeros(trainer.feat_dim), np.ones(trainer.feat_dim))
-    tree, _ = ckpt.load_tree(run_dir / "residual.msgpack", template)
+    tree, meta = ckpt.load_tree(run_dir / "residual.msgpack", template)
+    return tree, clf.load_classifier(run_dir / "classifier.msgpack")[0], meta
 
-    def make_controller(env):
-        hook = ClassifierHook(cls_init[0], trainer.window, trainer.features)
-        return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
-                                  tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier,
-                                  obs_window=cfg.obs_window, intent_params=tree.get("intent"),
-                                  intent_oracle=cfg.intent_oracle, intent_command_gain=cfg.intent_command)
 
-    return cfg, make_controller
+def trained_controller(trainer: ResidualTrainer, env, tree: dict, cls_params) -> ResidualController:
+    """The evaluation controller of a trained residual (load_trained's tree and classifier
+    parameters, concrete or traced) on the trainer's frozen base."""
+    cfg = trainer.cfg
+    hook = ClassifierHook(cls_params, trainer.window, trainer.features)
+    return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
+                              tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier,
+                              obs_window=cfg.obs_window, intent_params=tree.get("intent"),
+                              intent_oracle=cfg.intent_oracle, intent_command_gain=cfg.intent_command)
+
+
+def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None):
+    """(cfg, make_controller) of a finished residual run directory (or a snapshot of one):
+    config.json, residual.msgpack and the jointly trained classifier.msgpack (whose window and
+    features it was trained with); the base policy is read from the config's init.
+    make_controller(env) -> ResidualController. trainer: the run's own ResidualTrainer when the
+    caller still has it (saves rebuilding the env and the networks); only its shapes and the frozen
+    base are used, the weights come from run_dir."""
+    cfg = run_config(run_dir)
+    if trainer is None:
+        trainer = ResidualTrainer(cfg, pretrained.load(cfg.init), clf.load_classifier(Path(run_dir) / "classifier.msgpack"))
+    tree, cls_params, _ = load_trained(run_dir, trainer)
+    return cfg, lambda env: trained_controller(trainer, env, tree, cls_params)
 
 
 def write_follow_report(cfg: ResidualConfig, run_dir: Path, trainer: ResidualTrainer | None = None) -> dict:
