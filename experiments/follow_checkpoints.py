@@ -35,6 +35,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_tables as pt  # noqa: E402
+from summarize_follow import INTENTS  # noqa: E402
 
 from mjx_guidedog.errors import GuidedogInputError, cli_main  # noqa: E402
 
@@ -82,9 +83,6 @@ def row(label: str, env_steps, res: dict, base: dict) -> dict:
             **{f"{it}_net_along": f.get(f"{it}_net_along") for it in INTENTS},
             "push_return": ret, "push_return_ratio": None if ret is None or bp is None else ret / bp["episode_return"]["mean"],
             "push_fell_rate": None if p is None else p["fell_rate"]}
-
-
-INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")
 
 
 def _f(v, fmt="{:.3f}"):
