@@ -109,7 +109,9 @@ class ResidualConfig:
     # residuals that had the intent in their input and learned the command turned one way for
     # every twist (57-65%, experiments/results/STAGE3_LOG.md). Measured so far: no gain (CPU,
     # 300 k env steps: 60% net against 79% without it, the residual learned the one-way turn again;
-    # results/residual_cpu_mirror_yaw_anchors2_hold015_intent_command).
+    # results/residual_cpu_mirror_yaw_anchors2_hold015_intent_command; its snapshots every 25.6 k
+    # env steps swing between 64% and 86% against the base's 85%,
+    # results/residual_cpu_intent_command_snapshots; one H100, 7.5 M env steps: 87% against 85%).
     intent_command: float = 0.0
     env: EnvConfig = EnvConfig()
     redq: REDQConfig = REDQConfig()
