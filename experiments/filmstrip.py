@@ -177,7 +177,7 @@ def compose(imgs, times, fnorm, trace_t, trace_f, png: Path, title: str) -> None
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=4, loc="upper left")
     fig.suptitle(title, fontsize=9, y=1.0 + 0.3 / fig.get_size_inches()[1])
-    save_figure(fig, png, bbox_inches="tight")
+    save_figure(fig, png, palette=False, bbox_inches="tight")
 
 
 def parse_args(argv=None):

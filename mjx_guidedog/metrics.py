@@ -71,9 +71,13 @@ def read_jsonl(path: str | Path) -> list[dict]:
     return rows
 
 
-def save_figure(fig, png: str | Path, **savefig_kw) -> None:
+def save_figure(fig, png: str | Path, palette: bool = True, **savefig_kw) -> None:
     """Write a matplotlib figure as PNG atomically (a temporary file renamed over the target, so a
-    reader never sees half a file) and close it."""
+    reader never sees half a file) and close it. palette: store it with a 256-colour palette
+    (Pillow, which matplotlib requires). Why: a plot's lines, text and colormaps fit in 256 colours
+    with no visible change at a third of the RGBA file's size, and every committed figure travels
+    with each GPU call (the device tool's 64 MiB limit); rendered frames (the filmstrip) pass
+    palette=False."""
     import matplotlib.pyplot as plt
 
     png = Path(png)
@@ -81,6 +85,12 @@ def save_figure(fig, png: str | Path, **savefig_kw) -> None:
     tmp = png.with_name(png.stem + ".tmp.png")
     fig.savefig(tmp, **{"dpi": 110, **savefig_kw})
     plt.close(fig)
+    if palette:
+        from PIL import Image
+
+        with Image.open(tmp) as im:
+            img = im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
+        img.save(tmp, optimize=True)
     tmp.replace(png)
 
 
