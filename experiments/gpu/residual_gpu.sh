@@ -3,7 +3,9 @@
 # the committed 96.4% H100 classifier, train.max_wall_s=WALL s (compile included), then the stage's
 # own follow report (100 feedback + 100 push episodes per controller: leave ~3 min of LIMIT for
 # it). Everything in one tarball under $OUT; what exists is packed if the call runs out of time
-# (experiments/follow_report.py redoes the report on a copied run directory).
+# (experiments/follow_report.py redoes the report on a copied run directory). With
+# `--set train.snapshot_every=N` in SETS the run's snapshots/ (1.6 MB each) come back in the
+# tarball too, for experiments/follow_checkpoints.py on the CPU.
 set -u
 source experiments/gpu/setup.sh
 BASE=${BASE:-experiments/results/pretrain_gpu_h100_random_rsi/policy.msgpack}
@@ -15,5 +17,5 @@ timeout ${LIMIT:-560} python3 -m mjx_guidedog.train --stage residual --preset gp
   --workdir $RUN --set train.max_wall_s=${WALL:-330} --set train.checkpoint_buffer=false ${SETS:-} > /tmp/residual.log 2>&1
 echo "residual exit $? at ${SECONDS}s" >> /tmp/residual.log
 cd /tmp && tar czf $OUT/residual_gpu.tgz residual.log device.txt \
-  $(ls -d residual-gpu-s0/{config.json,metrics.jsonl,final_eval.json,random_policy_eval.json,follow_eval.json,residual.msgpack,classifier.msgpack,learning_curve.png} 2>/dev/null)
+  $(ls -d residual-gpu-s0/{config.json,metrics.jsonl,final_eval.json,random_policy_eval.json,follow_eval.json,residual.msgpack,classifier.msgpack,learning_curve.png,snapshots} 2>/dev/null)
 grep -v "\[#*-*\]" /tmp/residual.log | tail -5
