@@ -392,10 +392,8 @@ class ResidualTrainer(MeshParallel):
         # this process's copy of the (replicated) networks: the evaluation runs on one device
         cls_params, actor, norm, intent = distributed.local_copy(
             (ts.cls.params, ts.agent.actor, ts.norm, ts.intent.params if ts.intent is not None else None))
-        hook = ClassifierHook(cls_params, self.window, self.features)
-        return ResidualController(env, self.base_actor, self.base_norm, self.agent.actor_net, actor, norm, hook,
-                                  self.cfg.residual_scale, self.cfg.gate_by_classifier, use_residual,
-                                  self.cfg.obs_window, intent, self.cfg.intent_oracle, self.cfg.intent_command)
+        tree = {"actor": actor, "norm": norm} | ({"intent": intent} if intent is not None else {})
+        return trained_controller(self, env, tree, cls_params, use_residual)
 
     def evaluate(self, ts: ResidualState, key) -> dict:
         """Imitation evaluation of base + residual under the training perturbation."""
@@ -538,10 +536,10 @@ def run_config(run_dir: str | Path) -> ResidualConfig:
     raise GuidedogInputError(run_dir / "config.json", "not found (neither a residual run directory nor one of its snapshots)")
 
 
-def load_trained(run_dir: str | Path, trainer: ResidualTrainer) -> tuple[dict, dict, dict]:
+def load_trained(run_dir: str | Path, trainer: ResidualTrainer, cls_params=None) -> tuple[dict, dict, dict]:
     """(tree, classifier params, meta) of a finished residual run directory or snapshot: the
     residual.msgpack tree (actor, norm, intent) in the trainer's shapes and the jointly trained
-    classifier.msgpack's parameters."""
+    classifier.msgpack's parameters (cls_params: those, when the caller has already read them)."""
     run_dir = Path(run_dir)
     cfg = trainer.cfg
     k = jax.random.PRNGKey(0)
@@ -550,16 +548,20 @@ def load_trained(run_dir: str | Path, trainer: ResidualTrainer) -> tuple[dict, d
         template["intent"] = intent_lib.init_params(k, cfg.obs_window, trainer.feat_dim, cfg.intent_hidden,
                                                     np.zeros(trainer.feat_dim), np.ones(trainer.feat_dim))
     tree, meta = ckpt.load_tree(run_dir / "residual.msgpack", template)
-    return tree, clf.load_classifier(run_dir / "classifier.msgpack")[0], meta
+    if cls_params is None:
+        cls_params = clf.load_classifier(run_dir / "classifier.msgpack")[0]
+    return tree, cls_params, meta
 
 
-def trained_controller(trainer: ResidualTrainer, env, tree: dict, cls_params) -> ResidualController:
-    """The evaluation controller of a trained residual (load_trained's tree and classifier
-    parameters, concrete or traced) on the trainer's frozen base."""
+def trained_controller(trainer: ResidualTrainer, env, tree: dict, cls_params,
+                       use_residual: bool = True) -> ResidualController:
+    """The evaluation controller of a trained residual (load_trained's tree, or a training state's
+    networks, and classifier parameters, concrete or traced) on the trainer's frozen base;
+    use_residual=False: the base alone, through the same controller."""
     cfg = trainer.cfg
     hook = ClassifierHook(cls_params, trainer.window, trainer.features)
     return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
-                              tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier,
+                              tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier, use_residual,
                               obs_window=cfg.obs_window, intent_params=tree.get("intent"),
                               intent_oracle=cfg.intent_oracle, intent_command_gain=cfg.intent_command)
 
@@ -572,9 +574,11 @@ def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None):
     caller still has it (saves rebuilding the env and the networks); only its shapes and the frozen
     base are used, the weights come from run_dir."""
     cfg = run_config(run_dir)
+    cls_params = None
     if trainer is None:
-        trainer = ResidualTrainer(cfg, pretrained.load(cfg.init), clf.load_classifier(Path(run_dir) / "classifier.msgpack"))
-    tree, cls_params, _ = load_trained(run_dir, trainer)
+        cls_init = clf.load_classifier(Path(run_dir) / "classifier.msgpack")
+        trainer, cls_params = ResidualTrainer(cfg, pretrained.load(cfg.init), cls_init), cls_init[0]
+    tree, cls_params, _ = load_trained(run_dir, trainer, cls_params)
     return cfg, lambda env: trained_controller(trainer, env, tree, cls_params)
 
 
