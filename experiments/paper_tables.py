@@ -246,6 +246,13 @@ def run_dir_of(runs_dir: Path, variant: str, seed: int, overrides: dict | None =
     return Path((overrides or {}).get((variant, seed)) or Path(runs_dir) / run_name(variant, seed))
 
 
+def add_run_argument(parser) -> None:
+    """--run VARIANT:SEED=DIR, shared by the scripts that read RUNS_DIR (parse with parse_run_overrides)."""
+    parser.add_argument("--run", dest="runs", action="append", default=[], metavar="VARIANT:SEED=DIR",
+                        help="use the finished run in DIR (it holds policy.msgpack) for this variant and seed "
+                             "instead of RUNS_DIR/pretrain-VARIANT-sSEED; repeatable")
+
+
 def parse_run_overrides(items, parser) -> dict:
     """--run VARIANT:SEED=DIR (repeatable) -> {(variant, seed): Path}; each DIR must hold policy.msgpack."""
     out = {}
@@ -496,9 +503,7 @@ def parse_args(argv=None):
                    help="train config override, repeatable (replaces tiny's own)")
     p.add_argument("--no-train", action="store_true", help="only evaluate the runs that exist")
     p.add_argument("--dr", action="store_true", help="domain randomisation on in evaluation")
-    p.add_argument("--run", dest="runs", action="append", default=[], metavar="VARIANT:SEED=DIR",
-                   help="use the finished run in DIR (it holds policy.msgpack) for this variant and seed "
-                        "instead of RUNS_DIR/pretrain-VARIANT-sSEED; repeatable")
+    add_run_argument(p)
     a = p.parse_args(argv)
     a.run_overrides = parse_run_overrides(a.runs, p)
     fill_unset(a, TINY if a.tiny else FULL)

@@ -1,11 +1,13 @@
 """Robustness curves (beyond the paper): success rate vs gait-force gain and vs push magnitude.
 
     python experiments/robustness.py [--runs-dir DIR] [--seeds 0 1 2] [--variants none gait random both]
-        [--policy LABEL=PATH ...] [--gain-scales 0 0.5 1 1.5 2 3] [--push-scales 0 0.5 1 1.5 2 3]
+        [--run VARIANT:SEED=DIR ...] [--policy LABEL=PATH ...] [--gain-scales 0 0.5 1 1.5 2 3]
+        [--push-scales 0 0.5 1 1.5 2 3]
         [--episodes 100] [--steps 600] [--eval-seed 0] [--dr] [--out-dir DIR] [--tiny]
 
 For every pre-trained policy of experiments/paper_tables.py (RUNS_DIR/pretrain-<variant>-s<seed>/
-policy.msgpack) and any extra `--policy LABEL=PATH`, two sweeps of deterministic evaluation
+policy.msgpack, or the run directory `--run VARIANT:SEED=DIR` names for that variant and seed, as in
+paper_tables.py) and any extra `--policy LABEL=PATH`, two sweeps of deterministic evaluation
 episodes (the same episodes, i.e. the same evaluation seed, for every policy and every point):
   gait   perturbation "gait", the HELD-OUT people's force at the harness, its transmission gain
          multiplied by each `--gain-scales` value (1 = the default gain, 0 = no force);
@@ -188,7 +190,9 @@ def parse_args(argv=None):
     p.add_argument("--eval-seed", type=int, default=0)
     p.add_argument("--dr", action="store_true", help="domain randomisation on")
     p.add_argument("--out-dir", type=Path, default=None)
+    pt.add_run_argument(p)
     a = p.parse_args(argv)
+    a.run_overrides = pt.parse_run_overrides(a.runs, p)
     pt.fill_unset(a, TINY if a.tiny else FULL)
     if a.episodes < 2 or a.steps < 1:
         p.error("--episodes must be >= 2 and --steps >= 1")
@@ -208,7 +212,7 @@ def main(argv=None) -> int:
     pt.enable_compile_cache(cache)
     from mjx_guidedog import policy as policy_lib
 
-    runs = pt.read_policy_runs(a.runs_dir, a.variants, a.seeds)
+    runs = pt.read_policy_runs(a.runs_dir, a.variants, a.seeds, a.run_overrides)
     todo = [(v, s, d / "policy.msgpack") for v in a.variants for s, d in sorted(runs.get(v, {}).items())]
     todo += [(label, 0, path) for label, path in a.extra]
     if not todo:
@@ -248,6 +252,7 @@ def main(argv=None) -> int:
           f"Machine: {machine}. Device: {eval_device}. {cache_at_start}; XLA_FLAGS "
           f"`{os.environ.get('XLA_FLAGS', '')}`.\n",
           f"Policies: {', '.join(f'{n} (seeds {list(b)})' for n, b in results.items())}, from `{a.runs_dir}`"
+          + "".join(f", {v} seed {s} from `{d}`" for (v, s), d in sorted(a.run_overrides.items()))
           + (f" and {', '.join(f'{l}={p}' for l, p in a.extra)}" if a.extra else "")
           + (f"; missing: {', '.join(missing)}" if missing else "") + ".\n",
           f"Evaluation: {a.episodes} episodes x {a.steps} control steps per point, deterministic policy, evaluation "

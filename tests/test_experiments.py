@@ -10,6 +10,7 @@ renders the committed H100 policy and skips cleanly where offscreen rendering is
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import re
@@ -39,13 +40,16 @@ def _png_ok(path: Path) -> bool:
     return path.is_file() and path.stat().st_size > 2000 and path.read_bytes()[:8] == PNG_MAGIC
 
 
-def _paper_tables_module():
+def _experiment_module(name: str):
     sys.path.insert(0, str(EXP))
     try:
-        import paper_tables
+        return importlib.import_module(name)
     finally:
         sys.path.remove(str(EXP))
-    return paper_tables
+
+
+def _paper_tables_module():
+    return _experiment_module("paper_tables")
 
 
 @pytest.fixture(scope="module")
@@ -199,6 +203,12 @@ def test_paper_tables_run_overrides(tmp_path):
             pt.parse_args(["--runs-dir", str(runs), "--run", bad])
     with pytest.raises(SystemExit):
         pt.parse_args(["--run", f"random:0={elsewhere}", "--run", f"random:0={elsewhere}"])
+    # robustness.py reads the same runs the same way
+    rob = _experiment_module("robustness")
+    a = rob.parse_args(["--runs-dir", str(runs), "--seeds", "0", "1", "--run", f"random:0={elsewhere}"])
+    assert pt.read_policy_runs(a.runs_dir, a.variants, a.seeds, a.run_overrides) == got
+    with pytest.raises(SystemExit):
+        rob.parse_args(["--runs-dir", str(runs), "--run", f"random:0={tmp_path}"])
 
 
 def test_feedback_tolerance_tiny(tmp_path):
