@@ -139,15 +139,14 @@ def main(argv=None) -> int:
 
     from mjx_guidedog import follow_eval
     from mjx_guidedog import policy as policy_lib
-    from mjx_guidedog.agents import classifier as clf
     from mjx_guidedog.controllers import PolicyController
     from mjx_guidedog.progress import Progress
-    from mjx_guidedog.stages import pretrained, residual
+    from mjx_guidedog.stages import residual
 
     cfg = residual.run_config(a.run_dir)
     seed = cfg.seed if a.seed is None else a.seed
     todo = entries(a.run_dir)
-    trainer = residual.ResidualTrainer(cfg, pretrained.load(cfg.init), clf.load_classifier(todo[0][1] / "classifier.msgpack"))
+    trainer, _ = residual.run_trainer(todo[0][1], cfg)
     params, steps = [], []
     for _, d in todo:
         tree, cls_params, meta = residual.load_trained(d, trainer)

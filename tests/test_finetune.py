@@ -563,14 +563,12 @@ def test_snapshots_and_their_follow_evaluation(smoke_runs, tmp_path):
     import shutil
 
     from mjx_guidedog import follow_eval
-    from mjx_guidedog.agents import classifier as clf
-    from mjx_guidedog.stages import offpolicy, pretrained, residual
+    from mjx_guidedog.stages import offpolicy, residual
 
     res = smoke_runs["residual"][0]
     snaps = sorted(p.name for p in (res / "snapshots").iterdir())
     assert snaps == ["00000004", "00000008"]
-    trainer = residual.ResidualTrainer(residual.run_config(res), pretrained.load(residual.run_config(res).init),
-                                       clf.load_classifier(res / "classifier.msgpack"))
+    trainer, _ = residual.run_trainer(res)
     (t4, c4, m4), (t8, c8, m8), (tf, cf, mf) = (residual.load_trained(d, trainer)
                                                 for d in (res / "snapshots" / "00000004", res / "snapshots" / "00000008", res))
     assert (m4["env_steps"], m4["iteration"], m8["env_steps"], mf["env_steps"]) == (128, 4, 256, 256)

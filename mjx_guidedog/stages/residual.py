@@ -536,6 +536,15 @@ def run_config(run_dir: str | Path) -> ResidualConfig:
     raise GuidedogInputError(run_dir / "config.json", "not found (neither a residual run directory nor one of its snapshots)")
 
 
+def run_trainer(run_dir: str | Path, cfg: ResidualConfig | None = None) -> tuple[ResidualTrainer, dict]:
+    """(ResidualTrainer, classifier params) of a finished residual run directory or snapshot: its
+    config (cfg: run_config's, when the caller has it), its base policy (the config's init) and its
+    classifier.msgpack, read once. The trainer gives the networks' shapes and the frozen base."""
+    cfg = run_config(run_dir) if cfg is None else cfg
+    cls_init = clf.load_classifier(Path(run_dir) / "classifier.msgpack")
+    return ResidualTrainer(cfg, pretrained.load(cfg.init), cls_init), cls_init[0]
+
+
 def load_trained(run_dir: str | Path, trainer: ResidualTrainer, cls_params=None) -> tuple[dict, dict, dict]:
     """(tree, classifier params, meta) of a finished residual run directory or snapshot: the
     residual.msgpack tree (actor, norm, intent) in the trainer's shapes and the jointly trained
@@ -576,8 +585,7 @@ def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None):
     cfg = run_config(run_dir)
     cls_params = None
     if trainer is None:
-        cls_init = clf.load_classifier(Path(run_dir) / "classifier.msgpack")
-        trainer, cls_params = ResidualTrainer(cfg, pretrained.load(cfg.init), cls_init), cls_init[0]
+        trainer, cls_params = run_trainer(run_dir, cfg)
     tree, cls_params, _ = load_trained(run_dir, trainer, cls_params)
     return cfg, lambda env: trained_controller(trainer, env, tree, cls_params)
 
