@@ -281,14 +281,17 @@ def final_eval(a, env_cfg, pol, mean):
     mirrored = mean.copy()
     mirrored[2], mirrored[3] = mirror(mean[3]), mirror(mean[2])  # twist left <- mirror(twist right) and back
     table = lambda m: jnp.broadcast_to(jnp.asarray(m, jnp.float32), (a.episodes,) + mean.shape)
-    ctrls = {"base": PolicyController(env, pol),
-             f"{a.basis} per intent": OracleCorrection(env, pol, table(mean), a.scale),
-             f"{a.basis}, intent-blind": OracleCorrection(env, pol, table(blind), a.scale),
-             f"{a.basis}, twists mirrored": OracleCorrection(env, pol, table(mirrored), a.scale),
-             "the base's mirror image": MirrorImage(env, pol)}
+    rollout = lambda make: jax.jit(  # noqa: E731 - make(params) -> controller; one compile per family
+        lambda params, key: follow_eval.follow_rollout(env, make(params), a.episodes, a.steps, key))
+    oracle = rollout(lambda t: OracleCorrection(env, pol, t, a.scale))  # the three tables: one compile
+    runs = {"base": (rollout(lambda _: PolicyController(env, pol)), None),
+            f"{a.basis} per intent": (oracle, table(mean)),
+            f"{a.basis}, intent-blind": (oracle, table(blind)),
+            f"{a.basis}, twists mirrored": (oracle, table(mirrored)),
+            "the base's mirror image": (rollout(lambda _: MirrorImage(env, pol)), None)}
     out = {}
-    for label, ctrl in ctrls.items():  # the same episodes (key) for every controller
-        per = jax.device_get(follow_eval.make_follow_eval(env, ctrl, a.episodes, a.steps)(jax.random.PRNGKey(a.seed)))
+    for label, (run, params) in runs.items():  # the same episodes (key) for every controller
+        per = jax.device_get(run(params, jax.random.PRNGKey(a.seed)))
         out[label] = follow_eval.finite(follow_eval.follow_summary(per, a.steps))
         per_intent = {}
         p = {k: np.asarray(v) for k, v in per.items()}
