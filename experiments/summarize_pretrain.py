@@ -2,15 +2,18 @@
 
     python experiments/summarize_pretrain.py RUN_DIR --title "..." --command "..." --machine "..."
 reads metrics.jsonl (or metrics_*.jsonl), final_eval.json, random_policy_eval.json and writes
-RUN_DIR/summary.md and RUN_DIR/learning_curve.png.
+RUN_DIR/summary.md and RUN_DIR/learning_curve.png. Every input is checked before anything is
+written: a missing or unreadable file is one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
+from mjx_guidedog.errors import GuidedogInputError, cli_main
 from mjx_guidedog.metrics import plot_curves, read_jsonl
 
 KEYS = ("eval_return", "train_episode_return", "train_episode_length", "reward", "fall_rate",
@@ -25,20 +28,36 @@ def fmt(d, k):
     return "n/a" if v is None else f"{v:.3f}"
 
 
-def main():
-    p = argparse.ArgumentParser()
+def read_eval(path: Path) -> dict:
+    """An evaluation summary (final_eval.json, random_policy_eval.json) of the run."""
+    if not path.is_file():
+        raise GuidedogInputError(path, "not found (a pretrain run directory, or the files of its results.tgz)")
+    try:
+        d = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise GuidedogInputError(path, f"not valid JSON ({type(e).__name__})") from None
+    if not isinstance(d, dict) or not isinstance(d.get("episode_return"), dict) or "episodes" not in d:
+        raise GuidedogInputError(path, "not an evaluation summary (no episode_return / episodes)")
+    return d
+
+
+@cli_main
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("run_dir", type=Path)
     p.add_argument("--metrics", default="metrics.jsonl")
     p.add_argument("--title", default="pretrain")
     p.add_argument("--command", default="")
     p.add_argument("--machine", default="")
-    a = p.parse_args()
+    a = p.parse_args(argv)
     d = a.run_dir
-    rows = read_jsonl(d / a.metrics)
-    final = json.loads((d / "final_eval.json").read_text())
-    rnd = json.loads((d / "random_policy_eval.json").read_text())
-    plot_curves(d / a.metrics, d / "learning_curve.png", KEYS, title=a.title)
-    last = [r for r in rows if "train_episode_return" in r][-1]
+    if not (d / a.metrics).is_file():
+        raise GuidedogInputError(d / a.metrics, "not found (a pretrain run directory, or the files of its results.tgz)")
+    rows = [r for r in read_jsonl(d / a.metrics) if "train_episode_return" in r]
+    if not rows:
+        raise GuidedogInputError(d / a.metrics, "no training rows (train_episode_return) in it")
+    final, rnd = read_eval(d / "final_eval.json"), read_eval(d / "random_policy_eval.json")
+    last = rows[-1]
     lines = [f"# {a.title}", "", f"Command: `{a.command}`", "", f"Machine: {a.machine}", "",
              f"Budget used: {final.get('env_steps', last.get('env_steps'))} env steps, {final.get('updates')} critic updates, "
              f"{final.get('wall_time_s', last.get('wall_time_s')):.0f} s wall time (compile included).", "",
@@ -54,9 +73,13 @@ def main():
               f"{last.get('train_episode_return', float('nan')):.2f}, length {last.get('train_episode_length', float('nan')):.1f}, "
               f"{last.get('env_steps_per_s', float('nan')):.0f} env steps/s, sample reuse {last.get('sample_reuse', float('nan')):.1f}.",
               "", "![curves](learning_curve.png)", ""]
-    (d / "summary.md").write_text("\n".join(lines))
+    plot_curves(d / a.metrics, d / "learning_curve.png", KEYS, title=a.title)
+    tmp = d / "summary.md.tmp"
+    tmp.write_text("\n".join(lines))
+    tmp.replace(d / "summary.md")
     print("\n".join(lines))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

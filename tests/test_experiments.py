@@ -188,6 +188,32 @@ def test_scripts_without_policies_fail_clearly(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_summarize_pretrain_rebuilds_a_committed_summary(tmp_path):
+    """summarize_pretrain.py on a committed run's three input files writes the same summary.md (and
+    a curves PNG); a missing or broken input is one line and exit 2, with nothing written."""
+    src = EXP / "results" / "paper_tables_runs" / "pretrain-none-s2"
+    run = tmp_path / "run"
+    run.mkdir()
+    for f in ("metrics.jsonl", "final_eval.json", "random_policy_eval.json"):
+        shutil.copy(src / f, run)
+    head = (src / "summary.md").read_text().splitlines()
+    flags = ["--title", head[0].removeprefix("# "), "--command", head[2].removeprefix("Command: `").removesuffix("`"),
+             "--machine", head[4].removeprefix("Machine: ")]
+    r = _script("summarize_pretrain.py", run, *flags, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (run / "summary.md").read_text() == (src / "summary.md").read_text() and _png_ok(run / "learning_curve.png")
+    for broken, text in (("final_eval.json", None), ("random_policy_eval.json", "{not json"),
+                         ("final_eval.json", '{"episodes": 3}'), ("metrics.jsonl", '{"env_steps": 1}\n')):
+        bad = tmp_path / f"bad_{broken}_{text is None}"
+        shutil.copytree(run, bad)
+        (bad / "summary.md").unlink()
+        (bad / "learning_curve.png").unlink()
+        (bad / broken).unlink() if text is None else (bad / broken).write_text(text)
+        r = _script("summarize_pretrain.py", bad, timeout=300)
+        assert r.returncode == 2 and broken in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert not (bad / "summary.md").exists() and not (bad / "learning_curve.png").exists()
+
+
 def test_paper_tables_run_overrides(tmp_path):
     """--run VARIANT:SEED=DIR points one variant and seed at a run trained elsewhere."""
     pt = _paper_tables_module()
