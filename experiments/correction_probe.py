@@ -281,8 +281,7 @@ def final_eval(a, env_cfg, pol, mean):
     mirrored = mean.copy()
     mirrored[2], mirrored[3] = mirror(mean[3]), mirror(mean[2])  # twist left <- mirror(twist right) and back
     table = lambda m: jnp.broadcast_to(jnp.asarray(m, jnp.float32), (a.episodes,) + mean.shape)
-    rollout = lambda make: jax.jit(  # noqa: E731 - make(params) -> controller; one compile per family
-        lambda params, key: follow_eval.follow_rollout(env, make(params), a.episodes, a.steps, key))
+    rollout = lambda make: follow_eval.make_params_follow_eval(env, make, a.episodes, a.steps)  # noqa: E731
     oracle = rollout(lambda t: OracleCorrection(env, pol, t, a.scale))  # the three tables: one compile
     runs = {"base": (rollout(lambda _: PolicyController(env, pol)), None),
             f"{a.basis} per intent": (oracle, table(mean)),

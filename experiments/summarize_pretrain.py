@@ -13,8 +13,11 @@ import json
 import sys
 from pathlib import Path
 
-from mjx_guidedog.errors import GuidedogInputError, cli_main
-from mjx_guidedog.metrics import plot_curves, read_jsonl
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from paper_tables import write_atomic  # noqa: E402
+
+from mjx_guidedog.errors import GuidedogInputError, cli_main  # noqa: E402
+from mjx_guidedog.metrics import plot_curves, read_jsonl  # noqa: E402
 
 KEYS = ("eval_return", "train_episode_return", "train_episode_length", "reward", "fall_rate",
         "forward_speed", "q_mean")
@@ -28,12 +31,16 @@ def fmt(d, k):
     return "n/a" if v is None else f"{v:.3f}"
 
 
-def read_eval(path: Path) -> dict:
-    """An evaluation summary (final_eval.json, random_policy_eval.json) of the run."""
+def need_file(path: Path) -> Path:
     if not path.is_file():
         raise GuidedogInputError(path, "not found (a pretrain run directory, or the files of its results.tgz)")
+    return path
+
+
+def read_eval(path: Path) -> dict:
+    """An evaluation summary (final_eval.json, random_policy_eval.json) of the run."""
     try:
-        d = json.loads(path.read_text())
+        d = json.loads(need_file(path).read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise GuidedogInputError(path, f"not valid JSON ({type(e).__name__})") from None
     if not isinstance(d, dict) or not isinstance(d.get("episode_return"), dict) or "episodes" not in d:
@@ -51,9 +58,7 @@ def main(argv=None) -> int:
     p.add_argument("--machine", default="")
     a = p.parse_args(argv)
     d = a.run_dir
-    if not (d / a.metrics).is_file():
-        raise GuidedogInputError(d / a.metrics, "not found (a pretrain run directory, or the files of its results.tgz)")
-    rows = [r for r in read_jsonl(d / a.metrics) if "train_episode_return" in r]
+    rows = [r for r in read_jsonl(need_file(d / a.metrics)) if "train_episode_return" in r]
     if not rows:
         raise GuidedogInputError(d / a.metrics, "no training rows (train_episode_return) in it")
     final, rnd = read_eval(d / "final_eval.json"), read_eval(d / "random_policy_eval.json")
@@ -74,9 +79,7 @@ def main(argv=None) -> int:
               f"{last.get('env_steps_per_s', float('nan')):.0f} env steps/s, sample reuse {last.get('sample_reuse', float('nan')):.1f}.",
               "", "![curves](learning_curve.png)", ""]
     plot_curves(d / a.metrics, d / "learning_curve.png", KEYS, title=a.title)
-    tmp = d / "summary.md.tmp"
-    tmp.write_text("\n".join(lines))
-    tmp.replace(d / "summary.md")
+    write_atomic(d / "summary.md", "\n".join(lines))
     print("\n".join(lines))
     return 0
 

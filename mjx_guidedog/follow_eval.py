@@ -78,6 +78,12 @@ def make_follow_eval(env: GuideDogEnv, controller, episodes: int, steps: int):
     return jax.jit(lambda key: follow_rollout(env, controller, episodes, steps, key))
 
 
+def make_params_follow_eval(env: GuideDogEnv, make_controller, episodes: int, steps: int):
+    """jitted run(params, key) -> make_follow_eval's dict for make_controller(params): one compile
+    for every parameter set of one controller family (params: a pytree of arrays, or None)."""
+    return jax.jit(lambda params, key: follow_rollout(env, make_controller(params), episodes, steps, key))
+
+
 def follow_rollout(env: GuideDogEnv, controller, episodes: int, steps: int, key) -> dict:
     """make_follow_eval's rollout, unjitted: to trace inside a caller's jit whose controller is
     built from traced parameters (evaluate_controllers: one compile for many parameter sets)."""
@@ -204,7 +210,7 @@ def evaluate_controllers(env_cfg: EnvConfig, make_controller, params_list, episo
 
     def compiled(cfg, steps):
         env = GuideDogEnv(cfg, num_envs=episodes)
-        return jax.jit(lambda params, key: follow_rollout(env, make_controller(env, params), episodes, steps, key))
+        return make_params_follow_eval(env, lambda params: make_controller(env, params), episodes, steps)
 
     f_cfg = follow_env_config(env_cfg, follow_steps)
     run_force, run_free = compiled(f_cfg, follow_steps), compiled(unaided_config(f_cfg), follow_steps)

@@ -590,15 +590,15 @@ def test_snapshots_and_their_follow_evaluation(smoke_runs, tmp_path):
     # key evaluate_controllers gives them: seed + 1); one compile, where evaluate_controller would
     # also compile both follow rollouts (the smoke base falls before any feedback begins)
     from mjx_guidedog.env import GuideDogEnv
-    from mjx_guidedog.evaluation import eval_env_config
+    from mjx_guidedog.evaluation import eval_env_config, summarize
 
     cfg, make = residual.load_run(res)
     env = GuideDogEnv(eval_env_config(cfg.env, 600, "random", dr=False), num_envs=2)
-    own = jax.device_get(jax.jit(lambda k: follow_eval.follow_rollout(env, make(env), 2, 600, k))(
-        jax.random.PRNGKey(cfg.seed + 1)))
+    per = jax.device_get(follow_eval.make_follow_eval(env, make(env), 2, 600)(jax.random.PRNGKey(cfg.seed + 1)))
+    own = follow_eval.finite(summarize({k: per[k] for k in ("episode_return", "episode_length")}))
     got = data["results"]["final"]["random_push"]
-    assert np.isclose(got["episode_return"]["mean"], float(np.mean(own["episode_return"])), rtol=1e-4, atol=1e-4)
-    assert got["episode_length"]["mean"] == float(np.mean(own["episode_length"]))
+    assert np.isclose(got["episode_return"]["mean"], own["episode_return"]["mean"], rtol=1e-4, atol=1e-4)
+    assert got["episode_length"] == own["episode_length"]
     md = (out / "follow_checkpoints.md").read_text()
     assert md.count("| snapshot ") == 2 and "| final | 256 |" in md and "| base alone |" in md
     assert (out / "follow_checkpoints.png").stat().st_size > 2000
