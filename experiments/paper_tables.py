@@ -28,8 +28,10 @@
    episodes' return against env steps, mean over seeds with a +-1 std band.
 
 Outputs in OUT_DIR: table1.md, table2.md (each with the command, machine, devices, seeds and wall
-times), learning_curves.png, paper_tables.json (every per-seed evaluation summary). Training logs go
-to RUNS_DIR/logs/.
+times, and which config keys differ between the runs beyond variant and seed: e.g. a run given
+more wall time; table2.md ends with one row per run: device, wall time, env steps, critic updates,
+the compile's share and the iteration rate), learning_curves.png, paper_tables.json (every per-seed
+evaluation summary, the runs' facts and config differences). Training logs go to RUNS_DIR/logs/.
 
 --tiny is the CPU-sized version for CI: smoke preset (384 env steps, no uniform-random warm-up),
 the perturbations' first off interval shortened to 0-0.1 s (see TINY), seeds 0 1, 8 episodes x 100
@@ -309,6 +311,118 @@ def read_policy_runs(runs_dir: Path, variants, seeds, overrides: dict | None = N
     return out
 
 
+# ------------------------------------------------------------------------------- run facts
+def run_facts(d: Path) -> dict:
+    """What one finished run directory says about its training: wall time (s, compile included),
+    env steps, critic updates and device from final_eval.json; from metrics.jsonl the first logged
+    iteration and its wall time, and the iteration rate after it (compile and warm-up excluded:
+    runs that bought different env steps with the same wall time differ there or in the compile).
+    Missing or unreadable files leave their keys out."""
+    out = {}
+    try:
+        f = json.loads((d / "final_eval.json").read_text())
+        out.update(train_env_steps=f.get("env_steps"), train_updates=f.get("updates"),
+                   train_wall_s=f.get("wall_time_s"), train_device=f.get("device"))
+    except (OSError, ValueError):
+        pass
+    try:
+        rows = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines() if line.strip()]
+        timed = [(r["step"], r["wall_time_s"]) for r in rows if "step" in r and "wall_time_s" in r]
+    except (OSError, ValueError):
+        timed = []
+    if timed:
+        (i0, t0), (i1, t1) = timed[0], timed[-1]
+        out.update(first_logged_iteration=i0, first_logged_wall_s=t0,
+                   iterations_per_s_after=(i1 - i0) / (t1 - t0) if t1 > t0 and i1 > i0 else None)
+    return out
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, prefix + k + "."))
+        else:
+            out[prefix + k] = list(v) if isinstance(v, (list, tuple)) else v
+    return out
+
+
+# what tells the runs of one table apart by design: the variant (its perturbation) and the seed
+VARIANT_KEYS = ("seed", "env.perturb.mode")
+
+
+def resolved_config(data: dict, source: str) -> dict:
+    """A run's config.json dict resolved with the pretrain stage's defaults, as {dotted key: value}:
+    a run written before a key existed shows that key's default (the value it trained with).
+    Raises GuidedogInputError (a ValueError) on a key this version does not know."""
+    from mjx_guidedog import config as config_lib
+    from mjx_guidedog.stages.pretrain import PretrainConfig
+
+    return _flatten(config_lib.to_dict(config_lib.from_dict(PretrainConfig, data, source)))
+
+
+def config_differences(resolved: dict) -> dict:
+    """{run name: resolved_config} -> {dotted key: {run name: value}} for the keys whose values
+    differ between the runs, the variant and the seed aside (VARIANT_KEYS)."""
+    keys = sorted(set().union(*resolved.values())) if resolved else []
+    return {k: {n: f.get(k) for n, f in resolved.items()} for k in keys
+            if k not in VARIANT_KEYS and len({json.dumps(f.get(k)) for f in resolved.values()}) > 1}
+
+
+def run_config_differences(runs: dict) -> tuple[dict, list[str]]:
+    """config_differences of the runs of read_policy_runs, and the names of those without a
+    config.json it can read (missing, not JSON, or a key this version does not know)."""
+    resolved, unreadable = {}, []
+    for v, by_seed in runs.items():
+        for seed, d in sorted(by_seed.items()):
+            try:
+                resolved[run_name(v, seed)] = resolved_config(json.loads((d / "config.json").read_text()),
+                                                              str(d / "config.json"))
+            except (OSError, ValueError):
+                unreadable.append(run_name(v, seed))
+    return config_differences(resolved), unreadable
+
+
+def config_note(diffs: dict, missing: list[str]) -> str:
+    """One sentence on config_differences' result (values grouped: 'train.max_wall_s 440.0 in 8
+    runs, 470.0 in pretrain-both-s0')."""
+    parts = []
+    for k, by_run in diffs.items():
+        groups = {}
+        for n, v in by_run.items():
+            groups.setdefault(json.dumps(v), []).append(n)
+        parts.append(f"`{k}` " + ", ".join(f"{v} in " + (f"{len(ns)} runs" if len(ns) > 2 else " and ".join(ns))
+                                           for v, ns in sorted(groups.items(), key=lambda g: -len(g[1]))))
+    if parts:
+        note = "The runs' configs differ in more than variant and seed: " + "; ".join(parts)
+    else:
+        note = ("The runs' configs differ only in variant and seed (keys a run's config.json lacks read as this "
+                "version's defaults)")
+    if missing:
+        note += f"; no readable config.json in {', '.join(missing)}"
+    return note + "."
+
+
+def runs_table(runs_meta: dict) -> str:
+    """Markdown: one row per run that exists (variant, seed, directory, device, the training budget
+    and the facts of run_facts)."""
+    def num(x, fmt):
+        return "n/a" if x is None else format(x, fmt)
+
+    lines = ["| variant | seed | run | training device | wall (s) | env steps | critic updates "
+             "| first logged iteration at (s) | iterations/s after |", "|---|---:|---|---|---:|---:|---:|---|---:|"]
+    for name, m in runs_meta.items():
+        if m.get("missing"):
+            continue
+        first = (f"{m['first_logged_iteration']} at {m['first_logged_wall_s']:.0f}"
+                 if m.get("first_logged_iteration") is not None else "n/a")
+        lines.append(f"| {VARIANT_LABELS[m['variant']]} | {m['seed']} | `{repo_path(Path(m['run_dir']))}` | "
+                     f"{m.get('train_device') or 'n/a'} | {num(m.get('train_wall_s'), '.0f')} | "
+                     f"{num(m.get('train_env_steps'), ',.0f')} | {num(m.get('train_updates'), ',.0f')} | {first} | "
+                     f"{num(m.get('iterations_per_s_after'), '.2f')} |")
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------ training
 def train_command(args, variant: str, seed: int, run_dir: Path) -> list[str]:
     cmd = [sys.executable, "-m", "mjx_guidedog.train", "--stage", "pretrain", "--perturb", variant,
@@ -528,6 +642,7 @@ def main(argv=None) -> int:
     if not runs:
         print(f"no policies under {a.runs_dir}", file=sys.stderr)
         return 1
+    diffs, no_config = run_config_differences(runs)  # before the evaluation: a broken config costs no minutes
     print(f"evaluating {sum(len(r) for r in runs.values())} policies: {a.episodes} episodes x {a.eval_steps} steps",
           flush=True)
     evals = evaluate_runs(runs, a)
@@ -543,12 +658,9 @@ def main(argv=None) -> int:
     for v in VARIANTS:
         for s in a.seeds:
             d = run_dir_of(a.runs_dir, v, s, a.run_overrides)
-            m = {"run_dir": str(d), **train_info.get(d.name, {})}
-            fe = d / "final_eval.json"
-            if fe.is_file():
-                f = json.loads(fe.read_text())
-                m.update(train_env_steps=f.get("env_steps"), train_wall_s=f.get("wall_time_s"),
-                         train_device=f.get("device"))
+            m = {"variant": v, "seed": s, "run_dir": str(d), **train_info.get(d.name, {}), **run_facts(d)}
+            if not (d / "policy.msgpack").is_file():
+                m["missing"] = True
             runs_meta[run_name(v, s)] = m
     import jax  # noqa: F401  (initialised by the evaluation)
 
@@ -584,7 +696,8 @@ def main(argv=None) -> int:
         f"Training: preset `{a.preset}`, env steps per run {', '.join(map(str, train_steps)) or 'n/a'}, seeds "
         f"{', '.join(map(str, a.seeds))}, `--set` {' '.join(a.sets) or '(none)'}; {n_now} run(s) trained by this "
         f"command, the others reused from `{a.runs_dir}`{reused_note}; {walls}; this command's training phase "
-        f"{t_trained - t_start:.0f} s wall ({a.jobs} at a time).\n\n"
+        f"{t_trained - t_start:.0f} s wall ({a.jobs} at a time). {config_note(diffs, no_config)} One row per run: "
+        f"table2.md, Runs.\n\n"
         f"Evaluation: `mjx_guidedog.evaluate.evaluate_policy`, {a.episodes} episodes x {a.eval_steps} control steps "
         f"({a.eval_steps * 0.033:.1f} s) per policy, deterministic policy, evaluation seed {a.eval_seed} (the same "
         f"episodes' random draws for every policy), domain randomisation {'on' if a.dr else 'off'}; "
@@ -611,7 +724,10 @@ def main(argv=None) -> int:
            f"evaluated under the gait force of the held-out people at the harness.\n{tiny_note}\n{header}\n"
            f"{table_rows(t2)}\n\n"
            f"Ordering by mean return: paper {ordering(PAPER_TABLE_II)}; ours {ordering(ours_means)}.\n{scale_note}\n"
-           f"Learning curves (Fig. 4 style): ![curves](learning_curves.png)\n")
+           f"Learning curves (Fig. 4 style): ![curves](learning_curves.png)\n\n"
+           f"## Runs\n\n{runs_table(runs_meta)}\n\n(from each run's final_eval.json and metrics.jsonl; the "
+           f"first logged iteration's wall time holds the compile, and the rate after it is the training's own "
+           f"speed)\n")
     write_atomic(a.out_dir / "table1.md", md1)
     write_atomic(a.out_dir / "table2.md", md2)
     blob = {"command": command_line(), "machine": machine, "eval_device": eval_device,
@@ -620,6 +736,7 @@ def main(argv=None) -> int:
             "eval_seed": a.eval_seed, "dr": a.dr, "tiny": a.tiny,
             "paper": {"table_I": PAPER_TABLE_I, "table_II": PAPER_TABLE_II, "source": PAPER_NAME},
             "table_I": table1, "table_II": table2, "runs": runs_meta,
+            "config_differences": diffs, "configs_unreadable": no_config,
             "evaluations": {v: {str(s): e for s, e in by.items()} for v, by in evals.items()},
             "learning_curves": curves,
             "wall_time_s": {"train_phase": t_trained - t_start, "evaluation": t_evaluated - t_trained, "total": total}}

@@ -100,7 +100,8 @@ def test_paper_tables_reuse_runs_and_write_tables(tables, tiny):
         for key in ("Command: `python experiments/paper_tables.py --tiny", "Machine:", "Evaluation device:",
                     "seeds 0, 1", "wall", "do not reproduce the paper"):
             assert key in md, (name, key)
-    rows2 = _rows((out / "table2.md").read_text())
+    md2, runs_md = (out / "table2.md").read_text().split("\n## Runs\n")
+    rows2 = _rows(md2)
     header, body = rows2[0], rows2[1:]
     assert header[1] == "paper (Table II)" and "normalised" in header[3]
     assert len(body) == 4
@@ -128,6 +129,16 @@ def test_paper_tables_reuse_runs_and_write_tables(tables, tiny):
     assert blob["paper"]["table_II"]["random"] == 228.9
     assert _png_ok(out / "learning_curves.png")
     assert set(blob["learning_curves"]) == set(VARIANTS)
+    # one row per run with its training facts; every tiny run is a copy of one smoke run's files
+    run_rows = _rows(runs_md)[1:]
+    assert len(run_rows) == len(VARIANTS) * len(SEEDS)
+    smoke = json.loads((runs / "pretrain-none-s0" / "final_eval.json").read_text())
+    first = next(json.loads(l) for l in (runs / "pretrain-none-s0" / "metrics.jsonl").read_text().splitlines()
+                 if "wall_time_s" in json.loads(l))
+    for row in run_rows:
+        assert (row[5], row[6]) == (f"{smoke['env_steps']:,}", f"{smoke['updates']:,}")
+        assert row[7] == f"{first['step']} at {first['wall_time_s']:.0f}" and float(row[8]) > 0
+    assert "The runs' configs differ only in variant and seed" in md2 and blob["config_differences"] == {}
 
 
 def test_robustness_tiny(tiny, tables):
@@ -235,6 +246,37 @@ def test_paper_tables_run_overrides(tmp_path):
     assert pt.read_policy_runs(a.runs_dir, a.variants, a.seeds, a.run_overrides) == got
     with pytest.raises(SystemExit):
         rob.parse_args(["--runs-dir", str(runs), "--run", f"random:0={tmp_path}"])
+
+
+def test_paper_tables_names_what_else_differs_between_the_runs(tmp_path):
+    """The tables say which config keys differ between their runs beyond variant and seed: a key a
+    run's config.json lacks compares as its default (runs from before the key existed), a config
+    this version cannot read is named, not a crash after the evaluation."""
+    pt = _paper_tables_module()
+    base = json.loads((EXP / "results" / "paper_tables_runs" / "pretrain-none-s2" / "config.json").read_text())
+    older = json.loads(json.dumps(base))
+    del older["train"]["snapshot_every"]  # absent from runs made before it existed: its default, 0
+    longer = json.loads(json.dumps(base))
+    longer["train"]["max_wall_s"], longer["seed"], longer["env"]["perturb"]["mode"] = 470.0, 1, "both"
+    broken = json.loads(json.dumps(base))
+    broken["train"]["no_such_key"] = 1
+    runs = {}
+    for (v, s), cfg in {("none", 0): base, ("none", 1): older, ("both", 1): longer, ("gait", 0): broken}.items():
+        d = tmp_path / f"pretrain-{v}-s{s}"
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps(cfg))
+        runs.setdefault(v, {})[s] = d
+    runs["random"] = {0: tmp_path / "no-config"}
+    diffs, unreadable = pt.run_config_differences(runs)
+    assert diffs == {"train.max_wall_s": {"pretrain-none-s0": base["train"]["max_wall_s"],
+                                          "pretrain-none-s1": base["train"]["max_wall_s"],
+                                          "pretrain-both-s1": 470.0}}
+    assert sorted(unreadable) == ["pretrain-gait-s0", "pretrain-random-s0"]
+    note = pt.config_note(diffs, unreadable)
+    assert note.startswith("The runs' configs differ in more than variant and seed: `train.max_wall_s` 440.0 in "
+                           "pretrain-none-s0 and pretrain-none-s1, 470.0 in pretrain-both-s1")
+    assert "no readable config.json in pretrain-gait-s0, pretrain-random-s0" in note
+    assert pt.config_note({}, []).startswith("The runs' configs differ only in variant and seed")
 
 
 def test_feedback_tolerance_tiny(tmp_path):
