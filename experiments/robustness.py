@@ -220,6 +220,7 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 1
     policies = [(name, seed, path, policy_lib.load(path)) for name, seed, path in todo]  # validate all first
+    config_diffs = pt.run_config_differences(runs)  # between the variants' runs (the --policy extras aside)
     evaluators: dict = {}
     results: dict = {}
     sources: dict = {}
@@ -254,7 +255,7 @@ def main(argv=None) -> int:
           f"Policies: {', '.join(f'{n} (seeds {list(b)})' for n, b in results.items())}, from `{a.runs_dir}`"
           + "".join(f", {v} seed {s} from `{d}`" for (v, s), d in sorted(a.run_overrides.items()))
           + (f" and {', '.join(f'{l}={p}' for l, p in a.extra)}" if a.extra else "")
-          + (f"; missing: {', '.join(missing)}" if missing else "") + ".\n",
+          + (f"; missing: {', '.join(missing)}" if missing else "") + ". " + pt.config_note(*config_diffs) + "\n",
           f"Evaluation: {a.episodes} episodes x {a.steps} control steps per point, deterministic policy, evaluation "
           f"seed {a.eval_seed} (the same episodes for every policy and point), domain randomisation "
           f"{'on' if a.dr else 'off'}. Gait sweep: the held-out people's gait force at the harness, gain x scale, no pushes. "

@@ -148,6 +148,7 @@ def test_robustness_tiny(tiny, tables):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     md = (out / "robustness.md").read_text()
     assert "Command: `python experiments/robustness.py --tiny" in md and "Wall time:" in md
+    assert "The runs' configs differ only in variant and seed" in md
     tables_md = md.split("## ")[1:]
     assert len(tables_md) == 4
     for t in tables_md:
