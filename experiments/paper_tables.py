@@ -2,7 +2,7 @@
 
     python experiments/paper_tables.py [--preset gpu] [--steps N] [--seeds 0 1 2] [--runs-dir DIR]
         [--out-dir DIR] [--episodes 100] [--eval-steps 600] [--eval-seed 0] [--jobs 1]
-        [--set key=value ...] [--no-train] [--dr] [--tiny]
+        [--set key=value ...] [--no-train] [--check-runs] [--dr] [--tiny]
 
 1. Trains the four pre-training variants (perturbation none | gait | random | both) for each seed
    through the train CLI (`python -m mjx_guidedog.train --stage pretrain`, one subprocess per run,
@@ -26,6 +26,10 @@
 3. Plots Fig. 4-style learning curves from each run's metrics.jsonl: the trainer's periodic
    evaluation return (under the variant's own training perturbation) and the completed training
    episodes' return against env steps, mean over seeds with a +-1 std band.
+
+`--check-runs` prints the runs section and the config check below in seconds, with no training or
+evaluation and nothing written (exit 1 if a run is missing or the configs differ beyond variant
+and seed): the check to run after adding a run trained elsewhere.
 
 Outputs in OUT_DIR: table1.md, table2.md (each with the command, machine, devices, seeds and wall
 times, and which config keys differ between the runs beyond variant and seed: e.g. a run given
@@ -616,6 +620,9 @@ def parse_args(argv=None):
     p.add_argument("--set", dest="sets", action="append", default=None, metavar="KEY=VALUE",
                    help="train config override, repeatable (replaces tiny's own)")
     p.add_argument("--no-train", action="store_true", help="only evaluate the runs that exist")
+    p.add_argument("--check-runs", action="store_true",
+                   help="only print the runs section and the config check (no training, no evaluation, nothing "
+                        "written); exit 1 if a run is missing or the configs differ beyond variant and seed")
     p.add_argument("--dr", action="store_true", help="domain randomisation on in evaluation")
     add_run_argument(p)
     a = p.parse_args(argv)
@@ -628,9 +635,40 @@ def parse_args(argv=None):
     return a
 
 
+def runs_facts(a, train_info: dict) -> dict:
+    """{run name: run_facts + variant, seed, run_dir, the training phase's info, "missing" where the
+    directory holds no policy.msgpack} for every variant x seed of the command."""
+    out = {}
+    for v in VARIANTS:
+        for s in a.seeds:
+            d = run_dir_of(a.runs_dir, v, s, a.run_overrides)
+            m = {"variant": v, "seed": s, "run_dir": str(d), **train_info.get(d.name, {}), **run_facts(d)}
+            if not (d / "policy.msgpack").is_file():
+                m["missing"] = True
+            out[run_name(v, s)] = m
+    return out
+
+
+def check_runs(a) -> int:
+    """--check-runs: the runs section and the config check of the tables, in seconds, with no
+    evaluation and nothing written (e.g. after adding a run trained elsewhere). Exit 0, or 1 when
+    a run is missing, a config cannot be read or the configs differ beyond variant and seed."""
+    runs = read_policy_runs(a.runs_dir, VARIANTS, a.seeds, a.run_overrides)
+    diffs, no_config = run_config_differences(runs)
+    meta = runs_facts(a, {})
+    missing = [n for n, m in meta.items() if m.get("missing")]
+    print(runs_table(meta))
+    print(config_note(diffs, no_config))
+    if missing:
+        print(f"missing (no policy.msgpack): {', '.join(missing)}")
+    return 1 if missing or diffs or no_config else 0
+
+
 def main(argv=None) -> int:
     t_start = time.time()
     a = parse_args(argv)
+    if a.check_runs:
+        return check_runs(a)
     cache = setup_jax_env(a.tiny)
     machine = machine_description()
     cache_at_start = cache_note(cache)
@@ -653,15 +691,7 @@ def main(argv=None) -> int:
 
     table1 = {"none": aggregate(evals, "none", "none"), "gait": aggregate(evals, "none", "gait_heldout")}
     table2 = {v: aggregate(evals, v, "gait_heldout") for v in VARIANTS}
-    # per-run training facts from the run directories
-    runs_meta = {}
-    for v in VARIANTS:
-        for s in a.seeds:
-            d = run_dir_of(a.runs_dir, v, s, a.run_overrides)
-            m = {"variant": v, "seed": s, "run_dir": str(d), **train_info.get(d.name, {}), **run_facts(d)}
-            if not (d / "policy.msgpack").is_file():
-                m["missing"] = True
-            runs_meta[run_name(v, s)] = m
+    runs_meta = runs_facts(a, train_info)
     import jax  # noqa: F401  (initialised by the evaluation)
 
     eval_device = jax_description()

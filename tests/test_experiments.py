@@ -280,6 +280,37 @@ def test_paper_tables_names_what_else_differs_between_the_runs(tmp_path):
     assert pt.config_note({}, []).startswith("The runs' configs differ only in variant and seed")
 
 
+def test_paper_tables_check_runs(tmp_path, capsys):
+    """--check-runs prints the runs section and the config check without evaluating or writing:
+    exit 0 for a complete set of runs that differ only in variant and seed, 1 once one differs in
+    another key or a run is missing."""
+    pt = _paper_tables_module()
+    src = EXP / "results" / "paper_tables_runs" / "pretrain-none-s2"
+    runs = tmp_path / "runs"
+    for v in VARIANTS:
+        for s in (0, 1):
+            d = runs / f"pretrain-{v}-s{s}"
+            d.mkdir(parents=True)
+            cfg = json.loads((src / "config.json").read_text())
+            cfg["seed"], cfg["env"]["perturb"]["mode"] = s, v
+            (d / "config.json").write_text(json.dumps(cfg))
+            for f in ("final_eval.json", "metrics.jsonl"):
+                shutil.copy(src / f, d / f)
+            (d / "policy.msgpack").write_bytes(b"not read")
+    args = ["--check-runs", "--runs-dir", str(runs), "--seeds", "0", "1", "--out-dir", str(tmp_path / "out")]
+    assert pt.main(args) == 0
+    out = capsys.readouterr().out
+    assert len([l for l in out.splitlines() if l.startswith("| ")]) == 1 + len(VARIANTS) * 2  # header + runs
+    assert "32,063,488" in out and "The runs' configs differ only in variant and seed" in out
+    cfg = json.loads((runs / "pretrain-gait-s1" / "config.json").read_text())
+    cfg["train"]["max_wall_s"] = 470.0
+    (runs / "pretrain-gait-s1" / "config.json").write_text(json.dumps(cfg))
+    assert pt.main(args) == 1 and "470.0 in pretrain-gait-s1" in capsys.readouterr().out
+    assert pt.main(["--check-runs", "--runs-dir", str(runs), "--seeds", "0", "2", "--out-dir", str(tmp_path / "out")]) == 1
+    assert "missing (no policy.msgpack): pretrain-none-s2" in capsys.readouterr().out
+    assert not (tmp_path / "out").exists()
+
+
 def test_feedback_tolerance_tiny(tmp_path):
     """The force cap reaches the handle: the walking policy does not follow, so with a 5 N cap the
     person feels at most 5 N, with 30 N more than that; with --no-intent (the hand walks on at the
