@@ -635,7 +635,7 @@ def parse_args(argv=None):
     return a
 
 
-def runs_facts(a, train_info: dict) -> dict:
+def all_run_facts(a, train_info: dict) -> dict:
     """{run name: run_facts + variant, seed, run_dir, the training phase's info, "missing" where the
     directory holds no policy.msgpack} for every variant x seed of the command."""
     out = {}
@@ -655,7 +655,7 @@ def check_runs(a) -> int:
     a run is missing, a config cannot be read or the configs differ beyond variant and seed."""
     runs = read_policy_runs(a.runs_dir, VARIANTS, a.seeds, a.run_overrides)
     diffs, no_config = run_config_differences(runs)
-    meta = runs_facts(a, {})
+    meta = all_run_facts(a, {})
     missing = [n for n, m in meta.items() if m.get("missing")]
     print(runs_table(meta))
     print(config_note(diffs, no_config))
@@ -691,7 +691,7 @@ def main(argv=None) -> int:
 
     table1 = {"none": aggregate(evals, "none", "none"), "gait": aggregate(evals, "none", "gait_heldout")}
     table2 = {v: aggregate(evals, v, "gait_heldout") for v in VARIANTS}
-    runs_meta = runs_facts(a, train_info)
+    runs_meta = all_run_facts(a, train_info)
     import jax  # noqa: F401  (initialised by the evaluation)
 
     eval_device = jax_description()
