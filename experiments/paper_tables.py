@@ -329,10 +329,12 @@ def run_facts(d: Path) -> dict:
                    train_wall_s=f.get("wall_time_s"), train_device=f.get("device"))
     except (OSError, ValueError):
         pass
+    from mjx_guidedog.metrics import read_jsonl
+
     try:
-        rows = [json.loads(line) for line in (d / "metrics.jsonl").read_text().splitlines() if line.strip()]
-        timed = [(r["step"], r["wall_time_s"]) for r in rows if "step" in r and "wall_time_s" in r]
-    except (OSError, ValueError):
+        timed = [(r["step"], r["wall_time_s"]) for r in read_jsonl(d / "metrics.jsonl")
+                 if "step" in r and "wall_time_s" in r]
+    except OSError:
         timed = []
     if timed:
         (i0, t0), (i1, t1) = timed[0], timed[-1]
