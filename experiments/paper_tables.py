@@ -390,15 +390,20 @@ def run_config_differences(runs: dict) -> tuple[dict, list[str]]:
 
 
 def config_note(diffs: dict, missing: list[str]) -> str:
-    """One sentence on config_differences' result (values grouped: 'train.max_wall_s 440.0 in 8
-    runs, 470.0 in pretrain-both-s0')."""
+    """One sentence on config_differences' result (values grouped, the commonest first and counted,
+    the others' runs named up to 4: 'train.max_wall_s 440.0 in 8 runs, 470.0 in pretrain-both-s0')."""
+    def where(ns, commonest):
+        if len(ns) <= (2 if commonest else 4):
+            return ", ".join(ns[:-1]) + " and " + ns[-1] if len(ns) > 1 else ns[0]
+        return f"{len(ns)} runs"
+
     parts = []
     for k, by_run in diffs.items():
         groups = {}
         for n, v in by_run.items():
             groups.setdefault(json.dumps(v), []).append(n)
-        parts.append(f"`{k}` " + ", ".join(f"{v} in " + (f"{len(ns)} runs" if len(ns) > 2 else " and ".join(ns))
-                                           for v, ns in sorted(groups.items(), key=lambda g: -len(g[1]))))
+        ordered = sorted(groups.items(), key=lambda g: -len(g[1]))
+        parts.append(f"`{k}` " + ", ".join(f"{v} in {where(ns, i == 0)}" for i, (v, ns) in enumerate(ordered)))
     if parts:
         note = "The runs' configs differ in more than variant and seed: " + "; ".join(parts)
     else:

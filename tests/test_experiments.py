@@ -278,6 +278,12 @@ def test_paper_tables_names_what_else_differs_between_the_runs(tmp_path):
                            "pretrain-none-s0 and pretrain-none-s1, 470.0 in pretrain-both-s1")
     assert "no readable config.json in pretrain-gait-s0, pretrain-random-s0" in note
     assert pt.config_note({}, []).startswith("The runs' configs differ only in variant and seed")
+    # the commonest value is counted, a few other runs are named (more than four: counted too)
+    steps = {**{f"pretrain-none-s{s}": 60 for s in range(9)}, **{f"pretrain-gait-s{s}": 32 for s in range(3)}}
+    assert pt.config_note({"train.total_env_steps": steps}, []).endswith(
+        "`train.total_env_steps` 60 in 9 runs, 32 in pretrain-gait-s0, pretrain-gait-s1 and pretrain-gait-s2.")
+    steps.update({f"pretrain-both-s{s}": 32 for s in range(2)})
+    assert "32 in 5 runs" in pt.config_note({"train.total_env_steps": steps}, [])
 
 
 def test_paper_tables_check_runs(tmp_path, capsys):
