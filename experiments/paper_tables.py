@@ -334,7 +334,7 @@ def run_facts(d: Path) -> dict:
     try:
         timed = [(r["step"], r["wall_time_s"]) for r in read_jsonl(d / "metrics.jsonl")
                  if "step" in r and "wall_time_s" in r]
-    except OSError:
+    except (OSError, ValueError):  # missing, or not text (UnicodeDecodeError): no timings, as for final_eval.json
         timed = []
     if timed:
         (i0, t0), (i1, t1) = timed[0], timed[-1]
