@@ -678,6 +678,40 @@ def test_finetune_curves_from_committed_runs(tmp_path):
     assert r.returncode == 2 and "LABEL=DIR" in r.stderr and not (tmp_path / "bad").exists()
 
 
+def test_compare_runs_from_committed_runs(tmp_path):
+    """Runs compared by setting, from committed pretrain runs: each run's row is its final_eval.json,
+    each setting's row the mean over its runs, the config keys that differ are named, the PNG is
+    written; one-line errors (exit 2, nothing written) for one run, a repeated directory and a
+    folder without final_eval.json."""
+    runs = EXP / "results" / "paper_tables_runs"
+    given = [("gait", runs / "pretrain-gait-s1"), ("gait", runs / "pretrain-gait-s2"), ("none", runs / "pretrain-none-s1")]
+    out = tmp_path / "cmp"
+    r = _script("compare_runs.py", *[x for label, d in given for x in ("--run", f"{label}={d}")], "--out-dir", out,
+                timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    md = (out / "compare_runs.md").read_text()
+    rows = _rows(md)
+    finals = [json.loads((d / "final_eval.json").read_text()) for _, d in given]
+    per_run = {row[0]: row for row in rows if row[0].endswith(("-s1", "-s2"))}
+    assert list(per_run) == ["gait-s1", "gait-s2", "none-s1"]
+    for (name, row), f in zip(per_run.items(), finals):
+        assert row[2] == str(f["env_steps"]) and row[6].startswith(f"{f['episode_return']['mean']:.2f} +- ")
+    gait = next(row for row in rows if row[0] == "gait")
+    mean = (finals[0]["episode_return"]["mean"] + finals[1]["episode_return"]["mean"]) / 2
+    assert gait[1] == "2" and gait[2].startswith(f"{mean:.2f} +- ") and "[+-" in gait[2]
+    # the variant and the seed are not named; gait-s2 ran on an H200 with a step cap (the README there)
+    assert "`env.perturb.mode`" not in md
+    assert "`train.total_env_steps` 60000000 in gait-s1 and none-s1, 32000000 in gait-s2." in md
+    blob = json.loads((out / "compare_runs.json").read_text())
+    assert blob["settings"]["none"]["runs"] == 1 and blob["runs"]["none-s1"]["seed"] == 1
+    assert _png_ok(out / "compare_runs.png")
+    bad = tmp_path / "bad"
+    for args in ([f"a={given[0][1]}"], [f"a={given[0][1]}", f"b={given[0][1]}"], [f"a={given[0][1]}", f"b={tmp_path}"]):
+        r = _script("compare_runs.py", *[x for a in args for x in ("--run", a)], "--out-dir", bad)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()[-1]) < 300 and not bad.exists(), r.stderr
+    assert "no metrics.jsonl" in r.stderr
+
+
 def test_classifier_scaling_table_and_plot(tmp_path):
     """The scaling page from the committed CPU classifier runs: sorted by env steps, the seen set
     shown where a run has one, a clear error for a folder without results."""
