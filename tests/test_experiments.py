@@ -682,7 +682,7 @@ def test_compare_runs_from_committed_runs(tmp_path):
     """Runs compared by setting, from committed pretrain runs: each run's row is its final_eval.json,
     each setting's row the mean over its runs, the config keys that differ are named, the PNG is
     written; one-line errors (exit 2, nothing written) for one run, a repeated directory and a
-    folder without final_eval.json."""
+    folder that is not a run."""
     runs = EXP / "results" / "paper_tables_runs"
     given = [("gait", runs / "pretrain-gait-s1"), ("gait", runs / "pretrain-gait-s2"), ("none", runs / "pretrain-none-s1")]
     out = tmp_path / "cmp"
