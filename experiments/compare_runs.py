@@ -28,6 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import finetune_curves as fc  # noqa: E402
 import paper_tables as pt  # noqa: E402
+import summarize_pretrain as sp  # noqa: E402
 
 from mjx_guidedog.errors import GuidedogInputError, cli_main  # noqa: E402
 
@@ -54,16 +55,11 @@ def parse_args(argv=None):
 
 
 def read_final(d: Path) -> dict:
-    """The run's final_eval.json, checked for the entries tabulated here."""
+    """The run's final_eval.json (summarize_pretrain.read_eval), checked for the entries tabulated here."""
     path = d / "final_eval.json"
-    try:
-        f = json.loads(path.read_text())
-    except OSError:
-        raise GuidedogInputError(path, "not found (give a finished pretrain run directory)") from None
-    except ValueError as e:
-        raise GuidedogInputError(path, f"not JSON ({e})") from None
+    f = sp.read_eval(path)
     for k, _, _ in FINAL:
-        if not (isinstance(f, dict) and isinstance(f.get(k), dict) and isinstance(f[k].get("mean"), (int, float))):
+        if not (isinstance(f.get(k), dict) and isinstance(f[k].get("mean"), (int, float))):
             raise GuidedogInputError(path, f"has no {k} mean (not a final evaluation of the train CLI)")
     return f
 
@@ -90,7 +86,8 @@ def read_runs(items: list[tuple[str, str]]) -> dict:
     return runs
 
 
-def tables(runs: dict) -> list[str]:
+def tables(runs: dict, settings: dict) -> list[str]:
+    """The per-run and the per-setting table; settings: by_label(runs)."""
     head = "| " + " | ".join(t for _, t, _ in FINAL)
     rule = "|---:" * len(FINAL) + "|"
     lines = ["Per run (final evaluation, mean +- std [95% CI] over its episodes):", "",
@@ -105,7 +102,7 @@ def tables(runs: dict) -> list[str]:
                      f"{'-' if wall is None else f'{wall:.0f}'} | {f.get('episodes', '-')} | " + " | ".join(cells) + " |")
     lines += ["", "Per setting (mean +- std [95% CI, t] over its runs' final means; the interval needs two runs):", "",
               f"| setting | runs {head} |", "|---|---:" + rule]
-    for label, agg in by_label(runs).items():
+    for label, agg in settings.items():
         lines.append(f"| {label} | {agg['runs']} | " + " | ".join(pt.fmt_seeds(agg[k], n) for k, _, n in FINAL) + " |")
     return lines
 
@@ -153,17 +150,18 @@ def main(argv=None) -> int:
     t0 = time.time()
     runs = read_runs(a.runs)
     diffs = pt.config_differences({n: r["config"] for n, r in runs.items()})
+    settings = by_label(runs)
     a.out_dir.mkdir(parents=True, exist_ok=True)
     plot(runs, a.out_dir / "compare_runs.png", a.title)
     lines = [f"# {a.title}", "", *pt.run_header(pt.machine_description(), "none (reads finished runs)", time.time() - t0),
              "Runs: " + ", ".join(f"{n} `{pt.repo_path(r['dir'])}`" for n, r in runs.items()) + ". "
-             + pt.config_note(diffs, []), "", *tables(runs), "", "![learning curves](compare_runs.png)", ""]
+             + pt.config_note(diffs, []), "", *tables(runs, settings), "", "![learning curves](compare_runs.png)", ""]
     pt.write_atomic(a.out_dir / "compare_runs.md", "\n".join(lines))
     blob = {"command": pt.command_line(), "config_differences": diffs,
             "runs": {n: {"label": r["label"], "dir": pt.repo_path(r["dir"]), "seed": r["config"]["seed"],
                          "env_steps": r["final"].get("env_steps"), "wall_time_s": r["final"].get("wall_time_s"),
                          "final": {k: r["final"][k] for k, _, _ in FINAL}} for n, r in runs.items()},
-            "settings": by_label(runs)}
+            "settings": settings}
     pt.write_atomic(a.out_dir / "compare_runs.json", json.dumps(blob, indent=2))
     print(f"wrote {a.out_dir / 'compare_runs.md'}")
     return 0
