@@ -1,13 +1,17 @@
 """The fine-tuning issue's one table: the pre-trained, the reward-fine-tuned and the residual policy
 under the same follow and push evaluation.
 
-    python experiments/follow_compare.py [--finetune RUN] [--residual RUN] [--episodes 100]
-        [--arm-tau S] [--seed 0] [--out-dir DIR]
+    python experiments/follow_compare.py [--finetune RUN] [--residual RUN] [--base POLICY]
+        [--episodes 100] [--arm-tau S] [--seed 0] [--out-dir DIR]
 
 RUN: a finished run directory of `--stage finetune` (config.json, policy.msgpack; its classifier is
 read from the config's path) or `--stage residual` (config.json, residual.msgpack and the jointly
 trained classifier.msgpack). Both must start from the same pre-trained policy (their config's
-init): that policy alone is the first column. Each controller goes through the same episodes
+init): that policy alone is the first column. --base POLICY (a pretrain run directory or policy
+file) reads the base from there instead, for run directories copied from the machine that trained
+them, whose configs name the base by its path on that machine (experiments/gpu/
+pretrain_finetune_chain.sh writes /tmp/chain/pretrain); the runs must still name the same one.
+Each controller goes through the same episodes
 (mjx_guidedog/follow_eval.py, same seed):
   follow   1 s walking, then 4 s of one reactive feedback intent (pull back, push forward, twist
            left / right), DR off: the force the person feels at the handle (N), the motion along
@@ -47,6 +51,8 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--finetune", type=Path, help="a finished --stage finetune run directory")
     p.add_argument("--residual", type=Path, help="a finished --stage residual run directory")
+    p.add_argument("--base", type=Path, default=None,
+                   help="the pre-trained policy the runs start from, in place of the path their configs' init names")
     p.add_argument("--episodes", type=int, default=100, help="feedback episodes and push episodes per controller")
     p.add_argument("--arm-tau", type=float, default=None, help="perturb.feedback_arm_tau_s (s; default the presets')")
     p.add_argument("--seed", type=int, default=0)
@@ -56,6 +62,8 @@ def parse_args(argv=None):
         p.error("give --finetune RUN and / or --residual RUN")
     if a.episodes < 1 or (a.arm_tau is not None and a.arm_tau < 0):
         p.error("--episodes must be >= 1 and --arm-tau >= 0")
+    if a.base is not None and not a.base.exists():
+        p.error(f"--base {a.base}: not found (a pretrain run directory or policy file)")
     for flag, d, want in (("--finetune", a.finetune, ("config.json", "policy.msgpack")),
                           ("--residual", a.residual, ("config.json", "residual.msgpack", "classifier.msgpack"))):
         if d is not None:
@@ -81,13 +89,14 @@ def controllers(a):
         makers["reward fine-tuned"] = lambda env: PolicyController(env, tuned, hook)
         inits["--finetune"], envs["finetune"] = cfg.init, cfg.env
     if a.residual is not None:
-        cfg, make_residual = residual.load_run(a.residual)
+        recorded = residual.run_config(a.residual).init  # load_run's cfg holds --base in its place
+        cfg, make_residual = residual.load_run(a.residual, init=a.base)
         makers["residual"] = make_residual
-        inits["--residual"], envs["residual"] = cfg.init, cfg.env
+        inits["--residual"], envs["residual"] = recorded, cfg.env
     if len({str(Path(p).resolve()) for p in inits.values()}) > 1:
         raise GuidedogInputError(", ".join(f"{k} {v}" for k, v in inits.items()),
                                  "the runs start from different pre-trained policies")
-    init = next(iter(inits.values()))
+    init = next(iter(inits.values())) if a.base is None else str(a.base)
     base = policy_lib.load(init)
     env = envs.get("residual", envs.get("finetune"))
     tau = FINETUNE_PERTURB.feedback_arm_tau_s if a.arm_tau is None else a.arm_tau

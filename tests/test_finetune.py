@@ -554,6 +554,44 @@ def test_follow_compare_puts_the_three_policies_in_one_table(smoke_runs, base_po
     assert r.returncode == 2 and "missing config.json" in r.stderr and not (tmp_path / "bad").exists()
 
 
+def test_follow_scripts_read_a_moved_run_base_from_the_base_flag(smoke_runs, base_policy, tmp_path):
+    """A residual run directory copied from the machine that trained it names its base by that
+    machine's path (the GPU chain's /tmp/chain/pretrain): follow_compare.py and follow_report.py
+    then stop with a one-line error naming that path, a --base that does not exist is refused, and
+    nothing is written; with --base the base is read from there (the residual's frozen base is that
+    policy's actor) while the run's own files are used as they are."""
+    import importlib.util
+    import shutil
+
+    from mjx_guidedog import policy as policy_lib
+    from mjx_guidedog.env import GuideDogEnv
+
+    moved = tmp_path / "moved"
+    shutil.copytree(smoke_runs["residual"][0], moved, ignore=shutil.ignore_patterns("snapshots", "checkpoints"))
+    gone = tmp_path / "that_machine" / "pretrain"
+    cfg = json.loads((moved / "config.json").read_text())
+    (moved / "config.json").write_text(json.dumps({**cfg, "init": str(gone)}))
+    exp = Path(__file__).resolve().parents[1] / "experiments"
+    run = lambda script, *args: subprocess.run([sys.executable, str(exp / script), *map(str, args)], env=ENV,  # noqa: E731
+                                               capture_output=True, text=True, timeout=600)
+    for script, args in (("follow_compare.py", ("--residual", moved, "--out-dir", tmp_path / "out")),
+                         ("follow_report.py", (moved,))):
+        r = run(script, *args)
+        assert r.returncode == 2 and str(gone) in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+        r = run(script, *args, "--base", tmp_path / "nothing")
+        assert r.returncode == 2 and "--base" in r.stderr and "not found" in r.stderr, r.stderr[-2000:]
+    assert not (tmp_path / "out").exists() and not (moved / "follow_eval.json").exists()
+
+    spec = importlib.util.spec_from_file_location("follow_compare_under_test", exp / "follow_compare.py")
+    fc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fc)
+    makers, env_cfg, init = fc.controllers(fc.parse_args(["--residual", str(moved), "--base", str(base_policy)]))
+    assert init == str(base_policy) and list(makers) == ["pre-trained", "residual"]
+    ctrl = makers["residual"](GuideDogEnv(env_cfg, num_envs=1))
+    want = jax.tree_util.tree_leaves(policy_lib.load(base_policy).params)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(ctrl.base_actor), want, strict=True))
+
+
 def test_snapshots_and_their_follow_evaluation(smoke_runs, tmp_path):
     """train.snapshot_every=4 keeps the residual's final files at iterations 4 and 8 (the last one
     holds the final parameters); experiments/follow_checkpoints.py evaluates every snapshot, the

@@ -575,14 +575,17 @@ def trained_controller(trainer: ResidualTrainer, env, tree: dict, cls_params,
                               intent_oracle=cfg.intent_oracle, intent_command_gain=cfg.intent_command)
 
 
-def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None):
+def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None, init: str | Path | None = None):
     """(cfg, make_controller) of a finished residual run directory (or a snapshot of one):
     config.json, residual.msgpack and the jointly trained classifier.msgpack (whose window and
-    features it was trained with); the base policy is read from the config's init.
-    make_controller(env) -> ResidualController. trainer: the run's own ResidualTrainer when the
-    caller still has it (saves rebuilding the env and the networks); only its shapes and the frozen
-    base are used, the weights come from run_dir."""
+    features it was trained with); the base policy is read from the config's init, or from init
+    when given (a run directory copied from the machine that trained it names the base by its
+    path there; cfg then holds init). make_controller(env) -> ResidualController. trainer: the
+    run's own ResidualTrainer when the caller still has it (saves rebuilding the env and the
+    networks); only its shapes and the frozen base are used, the weights come from run_dir."""
     cfg = run_config(run_dir)
+    if init is not None:
+        cfg = dataclasses.replace(cfg, init=str(init))
     cls_params = None
     if trainer is None:
         trainer, cls_params = run_trainer(run_dir, cfg)
@@ -595,7 +598,7 @@ def write_follow_report(cfg: ResidualConfig, run_dir: Path, trainer: ResidualTra
     load_run)."""
     from .. import policy as policy_lib
 
-    _, residual_ctrl = load_run(run_dir, trainer)
+    _, residual_ctrl = load_run(run_dir, trainer, init=cfg.init)
     base = policy_lib.load(cfg.init)
     res = {"pretrained": follow_eval.evaluate_controller(cfg.env, lambda env: PolicyController(env, base),
                                                          cfg.follow_episodes, seed=cfg.seed),
