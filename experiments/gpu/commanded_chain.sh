@@ -13,6 +13,8 @@
 #      reward fine-tune with the pre-training run's own critics.
 #   MODE=start WAIT=545 WALL=360 RES_WALL=160 FT_WALL=130 bash experiments/gpu/commanded_chain.sh
 #   MODE=collect bash experiments/gpu/commanded_chain.sh     # the next call, while the machine is warm
+# First run: one H100, 2026-12-24 (experiments/results/commanded_chain_h100/): the base learned
+# neither the ranges nor more force in 360 s, and the residual on it does not follow.
 # BENCH=1 first runs `bench redq --critic-dtype bfloat16` into $OUT (before the chain: the two must
 # not share the GPU). CPU dry run: PRESET=smoke SKIP_SETUP=1 OUT=/tmp/out EXTRA='--set
 # redq.actor_hidden=[512,256]' (EXTRA: more flags for the pretrain and the fine-tune, which keep

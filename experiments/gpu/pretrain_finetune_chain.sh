@@ -12,7 +12,9 @@
 # and/or residual; default finetune), FT_WALL / RES_WALL (their wall s, 240 each), FT_SET / RES_SET
 # (their extra flags), CLS (the classifier both read), PRESET (gpu; smoke for a dry run),
 # WAIT (s to wait for the chain, 540), SKIP_SETUP=1 (dev machine: the package is installed).
-# Everything lands in $OUT/chain.tgz; without agent.msgpack files, which stay on the machine.
+# Everything lands in $OUT/chain.tgz; without agent.msgpack files, which stay on the machine. The
+# stages' configs name their base $CHAIN/pretrain, a path on that machine: evaluate them here with
+# `--base <the unpacked pretrain/>` (experiments/follow_compare.py, experiments/follow_report.py).
 set -u
 [ -n "${SKIP_SETUP:-}" ] || source experiments/gpu/setup.sh
 MODE=${MODE:-start}
