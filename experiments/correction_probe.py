@@ -359,7 +359,7 @@ def main(argv=None) -> int:
     import follow_compare
 
     machine, device = pt.machine_description(), pt.jax_description()
-    _, env_cfg, init = follow_compare.controllers(SimpleNamespace(finetune=None, residual=a.run, arm_tau=None))
+    _, env_cfg, init = follow_compare.controllers(SimpleNamespace(finetune=None, residual=a.run, base=None, arm_tau=None))
     if a.source is not None and a.base is None and a.source.get("policy"):
         init = pt.REPO / a.source["policy"]  # the base the deltas were searched on
     try:

@@ -285,7 +285,7 @@ def main(argv=None) -> int:
     from mjx_guidedog.env import GuideDogEnv
 
     machine, device = pt.machine_description(), pt.jax_description()
-    _, env_cfg, _ = follow_compare.controllers(SimpleNamespace(finetune=None, residual=a.run, arm_tau=None))
+    _, env_cfg, _ = follow_compare.controllers(SimpleNamespace(finetune=None, residual=a.run, base=None, arm_tau=None))
     pol = policy_lib.load(a.policy)
     # unset, the anchoring is the one the base was trained with (a base trained with two anchors
     # per cycle would walk a different reference under one)
