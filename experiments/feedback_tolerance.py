@@ -20,7 +20,7 @@ where the base policy it corrects stays up long enough to be corrected; this say
 person walks on at the pace they had at the onset): the force and falls that come from the robot's
 own motion, not from the feedback. A follower can only remove the difference.
 
-The cap is a traced argument (a shallow copy of the env whose perturber's config holds it), so each
+The cap is a traced argument (follow_eval.with_feedback_force), so each
 policy architecture compiles once for all caps; every cap sees the same episodes (same key).
 
 Outputs in OUT_DIR: feedback_tolerance.md (command, machine, device, wall time, table; a second
@@ -33,7 +33,6 @@ x 60 steps.
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import json
 import sys
@@ -68,13 +67,8 @@ def make_point_fn(episodes: int, steps: int, arm_tau: float | None = None, no_in
     cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, **pert_kw))
     env = GuideDogEnv(follow_eval.follow_env_config(cfg, steps), num_envs=episodes)
 
-    def run(policy, key, cap):
-        # the perturber reads feedback_force_n[1] as the reactive force cap (N); nothing shared is mutated
-        pert = copy.copy(env.perturber)
-        lo = min(env.perturber.cfg.feedback_force_n[0], 1.0)
-        pert.cfg = dataclasses.replace(env.perturber.cfg, feedback_force_n=(lo, cap))
-        capped = copy.copy(env)
-        capped.perturber = pert
+    def run(policy, key, cap):  # the reactive force capped at cap (N), traced
+        capped = follow_eval.with_feedback_force(env, (min(env.perturber.cfg.feedback_force_n[0], 1.0), cap))
         return follow_eval.make_follow_eval(capped, PolicyController(capped, policy), episodes, steps)(key)
 
     return jax.jit(run)

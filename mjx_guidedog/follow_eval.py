@@ -39,6 +39,7 @@ which the follow behaviour must not cost.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import jax
@@ -67,6 +68,19 @@ def follow_env_config(cfg: EnvConfig, steps: int = 165) -> EnvConfig:
 def unaided_config(cfg: EnvConfig) -> EnvConfig:
     """A follow config's force-free twin: the same intents and hand path, the force capped at 0 N."""
     return dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(0.0, 0.0)))
+
+
+def with_feedback_force(env: GuideDogEnv, force_n) -> GuideDogEnv:
+    """A shallow copy of env whose perturber draws the feedback magnitude from U(force_n[0],
+    force_n[1]) and caps the reactive force at force_n[1] (N; traced values allowed), so rollouts
+    that differ only in the force (a follow run and its force-free twin, a sweep of caps) share
+    one compile. Nothing shared is mutated. The env's own config still holds its force: only the
+    force-cap curriculum reads that, and evaluation configs have it off (eval_env_config)."""
+    pert = copy.copy(env.perturber)
+    pert.cfg = dataclasses.replace(env.perturber.cfg, feedback_force_n=(force_n[0], force_n[1]))
+    out = copy.copy(env)
+    out.perturber = pert
+    return out
 
 
 def _wrap(a):
@@ -196,8 +210,8 @@ def evaluate_controllers(env_cfg: EnvConfig, make_controller, params_list, episo
                          push_steps: int = 600, seed: int = 0, on_done=None) -> list[dict]:
     """Both evaluations (follow with its force-free twin, then random pushes) for one controller
     family at each parameter set in params_list: make_controller(env, params) -> controller, where
-    params is a pytree of arrays (traced: each of the three rollouts compiles once for the whole
-    list, e.g. a run's snapshots) or None. Every entry sees the same episodes (the same keys).
+    params is a pytree of arrays (traced: the follow rollout, which its force-free twin shares,
+    and the push rollout each compile once for the whole list, e.g. a run's snapshots) or None. Every entry sees the same episodes (the same keys).
     push_steps 0 skips the push episodes (their entry is then None). on_done(i, result) is called
     after each entry (a progress bar)."""
     import time
@@ -208,18 +222,24 @@ def evaluate_controllers(env_cfg: EnvConfig, make_controller, params_list, episo
           + f" (one compile each; minutes on a CPU){f' for {len(params_list)} parameter sets' if len(params_list) > 1 else ''}",
           flush=True)
 
-    def compiled(cfg, steps):
-        env = GuideDogEnv(cfg, num_envs=episodes)
-        return make_params_follow_eval(env, lambda params: make_controller(env, params), episodes, steps)
-
     f_cfg = follow_env_config(env_cfg, follow_steps)
-    run_force, run_free = compiled(f_cfg, follow_steps), compiled(unaided_config(f_cfg), follow_steps)
-    run_push = compiled(eval_env_config(env_cfg, push_steps, "random", dr=False), push_steps) if push_steps else None
+    f_env = GuideDogEnv(f_cfg, num_envs=episodes)
+
+    @jax.jit
+    def run_follow(params, key, force_n):  # the force and its twin (unaided_config's 0 N): one compile
+        env = with_feedback_force(f_env, force_n)
+        return follow_rollout(env, make_controller(env, params), episodes, follow_steps, key)
+
+    force, free = jnp.asarray(f_cfg.perturb.feedback_force_n, jnp.float32), jnp.zeros(2, jnp.float32)
+    run_push = None
+    if push_steps:
+        p_env = GuideDogEnv(eval_env_config(env_cfg, push_steps, "random", dr=False), num_envs=episodes)
+        run_push = make_params_follow_eval(p_env, lambda params: make_controller(p_env, params), episodes, push_steps)
     out = []
     for i, params in enumerate(params_list):
         key = jax.random.PRNGKey(seed)  # the same key for the force and its twin: paired episodes
-        follow = follow_summary(jax.device_get(run_force(params, key)), follow_steps,
-                                unaided=jax.device_get(run_free(params, key)))
+        follow = follow_summary(jax.device_get(run_follow(params, key, force)), follow_steps,
+                                unaided=jax.device_get(run_follow(params, key, free)))
         push = None
         if run_push is not None:  # no feedback: returns/lengths only
             per = jax.device_get(run_push(params, jax.random.PRNGKey(seed + 1)))
