@@ -13,8 +13,10 @@ residual_cpu_mirror_yaw_anchors2_hold015_intent_command/), which only two whole 
 Every snapshot, the final parameters and the frozen base policy alone go through the same
 episodes as the stage's own follow report (mjx_guidedog/follow_eval.py, the run's env config): per
 feedback episode 1 s of walking, then 4 s of one reactive intent, with its force-free twin; then
-as many episodes of 600 steps under random pushes (--no-push: none, a third of the time). The snapshots' parameters are
-arguments of the compiled rollouts: three compiles for all of them. With the default --seed (the
+as many episodes of 600 steps under random pushes (--no-push: none, which saves the push
+rollouts and their compile). The snapshots' parameters are arguments of the compiled rollouts:
+two compiles for all of them (the follow rollout, which its force-free twin shares, and the push
+rollout). With the default --seed (the
 run's own seed) the final row repeats the run's follow_eval.json; choosing a snapshot by these
 episodes and then quoting its score on them flatters it: choose with one --seed, report with
 another.

@@ -219,7 +219,7 @@ def evaluate_controllers(env_cfg: EnvConfig, make_controller, params_list, episo
     t0 = time.time()
     print(f"follow evaluation: {episodes} feedback episodes x {follow_steps} steps and their force-free twins"
           + (f", then {episodes} push episodes x {push_steps} steps" if push_steps else "")
-          + f" (one compile each; minutes on a CPU){f' for {len(params_list)} parameter sets' if len(params_list) > 1 else ''}",
+          + f" (the twins share the follow compile; minutes on a CPU){f' for {len(params_list)} parameter sets' if len(params_list) > 1 else ''}",
           flush=True)
 
     f_cfg = follow_env_config(env_cfg, follow_steps)
