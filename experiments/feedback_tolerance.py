@@ -20,8 +20,8 @@ where the base policy it corrects stays up long enough to be corrected; this say
 person walks on at the pace they had at the onset): the force and falls that come from the robot's
 own motion, not from the feedback. A follower can only remove the difference.
 
-The cap is a traced argument (follow_eval.with_feedback_force), so each
-policy architecture compiles once for all caps; every cap sees the same episodes (same key).
+The cap is a traced argument (follow_eval.with_feedback_force), so each policy architecture
+compiles once for all caps; every cap sees the same episodes (same key).
 
 Outputs in OUT_DIR: feedback_tolerance.md (command, machine, device, wall time, table; a second
 table per intent: falls and the motion along it, where the policy's own heading drift shows),

@@ -16,10 +16,9 @@ feedback episode 1 s of walking, then 4 s of one reactive intent, with its force
 as many episodes of 600 steps under random pushes (--no-push: none, which saves the push
 rollouts and their compile). The snapshots' parameters are arguments of the compiled rollouts:
 two compiles for all of them (the follow rollout, which its force-free twin shares, and the push
-rollout). With the default --seed (the
-run's own seed) the final row repeats the run's follow_eval.json; choosing a snapshot by these
-episodes and then quoting its score on them flatters it: choose with one --seed, report with
-another.
+rollout). With the default --seed (the run's own seed) the final row repeats the run's
+follow_eval.json; choosing a snapshot by these episodes and then quoting its score on them
+flatters it: choose with one --seed, report with another.
 
 Outputs in OUT_DIR (default RUN_DIR/follow_checkpoints/): follow_checkpoints.json (every
 snapshot's follow_eval-style result), follow_checkpoints.md (command, machine, wall time, one row

@@ -211,8 +211,8 @@ def evaluate_controllers(env_cfg: EnvConfig, make_controller, params_list, episo
     """Both evaluations (follow with its force-free twin, then random pushes) for one controller
     family at each parameter set in params_list: make_controller(env, params) -> controller, where
     params is a pytree of arrays (traced: the follow rollout, which its force-free twin shares,
-    and the push rollout each compile once for the whole list, e.g. a run's snapshots) or None. Every entry sees the same episodes (the same keys).
-    push_steps 0 skips the push episodes (their entry is then None). on_done(i, result) is called
+    and the push rollout each compile once for the whole list, e.g. a run's snapshots) or None.
+    Every entry sees the same episodes (the same keys). push_steps 0 skips the push episodes (their entry is then None). on_done(i, result) is called
     after each entry (a progress bar)."""
     import time
 
