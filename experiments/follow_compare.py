@@ -89,10 +89,11 @@ def controllers(a):
         makers["reward fine-tuned"] = lambda env: PolicyController(env, tuned, hook)
         inits["--finetune"], envs["finetune"] = cfg.init, cfg.env
     if a.residual is not None:
-        recorded = residual.run_config(a.residual).init  # load_run's cfg holds --base in its place
-        cfg, make_residual = residual.load_run(a.residual, init=a.base)
-        makers["residual"] = make_residual
-        inits["--residual"], envs["residual"] = recorded, cfg.env
+        cfg = residual.run_config(a.residual)
+        inits["--residual"], envs["residual"] = cfg.init, cfg.env
+        if a.base is not None:
+            cfg = dataclasses.replace(cfg, init=str(a.base))
+        _, makers["residual"] = residual.load_run(a.residual, cfg=cfg)
     if len({str(Path(p).resolve()) for p in inits.values()}) > 1:
         raise GuidedogInputError(", ".join(f"{k} {v}" for k, v in inits.items()),
                                  "the runs start from different pre-trained policies")

@@ -575,17 +575,16 @@ def trained_controller(trainer: ResidualTrainer, env, tree: dict, cls_params,
                               intent_oracle=cfg.intent_oracle, intent_command_gain=cfg.intent_command)
 
 
-def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None, init: str | Path | None = None):
+def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None, cfg: ResidualConfig | None = None):
     """(cfg, make_controller) of a finished residual run directory (or a snapshot of one):
     config.json, residual.msgpack and the jointly trained classifier.msgpack (whose window and
-    features it was trained with); the base policy is read from the config's init, or from init
-    when given (a run directory copied from the machine that trained it names the base by its
-    path there; cfg then holds init). make_controller(env) -> ResidualController. trainer: the
-    run's own ResidualTrainer when the caller still has it (saves rebuilding the env and the
-    networks); only its shapes and the frozen base are used, the weights come from run_dir."""
-    cfg = run_config(run_dir)
-    if init is not None:
-        cfg = dataclasses.replace(cfg, init=str(init))
+    features it was trained with); the base policy is read from the config's init.
+    make_controller(env) -> ResidualController. trainer: the run's own ResidualTrainer when the
+    caller still has it (saves rebuilding the env and the networks); only its shapes and the frozen
+    base are used, the weights come from run_dir. cfg: run_config's, when the caller has it (as
+    run_trainer), e.g. with another init for a run directory copied from the machine that trained
+    it, whose config names the base by its path there."""
+    cfg = run_config(run_dir) if cfg is None else cfg
     cls_params = None
     if trainer is None:
         trainer, cls_params = run_trainer(run_dir, cfg)
@@ -598,7 +597,7 @@ def write_follow_report(cfg: ResidualConfig, run_dir: Path, trainer: ResidualTra
     load_run)."""
     from .. import policy as policy_lib
 
-    _, residual_ctrl = load_run(run_dir, trainer, init=cfg.init)
+    _, residual_ctrl = load_run(run_dir, trainer, cfg)
     base = policy_lib.load(cfg.init)
     res = {"pretrained": follow_eval.evaluate_controller(cfg.env, lambda env: PolicyController(env, base),
                                                          cfg.follow_episodes, seed=cfg.seed),
