@@ -396,6 +396,67 @@ def test_reference_rate_equals_the_clip_played_at_that_rate(tmp_path):
         config_lib.override(EnvConfig(), ["episode.reference_rate=[0,1]"])
 
 
+def test_reference_stride_share_keeps_the_stepping_frequency_and_scales_the_stride():
+    """episode.reference_stride_share: of a speed factor k, k^(1 - share) goes to the playback
+    rate and k^share to the stride. share 1 at k = 0.7: the clip time advances as at rate 1, each
+    joint swings 0.7 x as far about the clip's mean pose at 0.7 x the joint velocity, the root
+    progresses 0.7 x as far at 0.7 x the horizontal velocity, height and orientation as recorded;
+    reference-state init starts in that pose; with a turning reference too. share 0.5 splits k
+    evenly; share 0 is the playback rate alone (stride 1); a command's rate is split the same way;
+    the flag's range is checked."""
+    import dataclasses
+
+    from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog import config as config_lib
+
+    k, t0 = 0.7, 0.05
+    ep = EpisodeConfig(reference_init_prob=1.0)
+    env_1 = GuideDogEnv(EnvConfig(episode=ep))
+    env_s = GuideDogEnv(EnvConfig(episode=dataclasses.replace(ep, reference_rate=(k, k), reference_stride_share=1.0)))
+    s1, ss = env_1.reset(jax.random.PRNGKey(0), start_phase=t0), env_s.reset(jax.random.PRNGKey(0), start_phase=t0)
+    ex1, exs = s1.info["env"], ss.info["env"]
+    assert float(exs.ref_rate) == pytest.approx(1.0) and float(exs.ref_stride) == pytest.approx(k)
+    assert float(ex1.ref_stride) == 1.0
+    assert float(env_s.clip_time(exs, 17)) == pytest.approx(float(env_1.clip_time(ex1, 17)))
+    mean = env_s.clip_mean_joints
+    ts = t0 + jnp.arange(0.0, 0.6, 0.01)  # inside the first cycle (no re-anchoring)
+    r1, rs = env_1.reference(ex1, ts), env_s.reference(exs, ts)
+    np.testing.assert_allclose(rs.joints - mean, k * (np.asarray(r1.joints) - mean), atol=1e-5)
+    np.testing.assert_allclose(rs.joint_vel, k * np.asarray(r1.joint_vel), rtol=1e-5, atol=1e-5)
+    d1, ds = np.asarray(r1.root_pos[:, :2] - r1.root_pos[0, :2]), np.asarray(rs.root_pos[:, :2] - rs.root_pos[0, :2])
+    np.testing.assert_allclose(ds, k * d1, atol=1e-5)
+    np.testing.assert_allclose(rs.root_lin_vel[:, :2], k * np.asarray(r1.root_lin_vel[:, :2]), atol=1e-5)
+    np.testing.assert_allclose(rs.root_lin_vel[:, 2], r1.root_lin_vel[:, 2], atol=1e-6)
+    np.testing.assert_allclose(rs.root_pos[:, 2], r1.root_pos[:, 2], atol=1e-6)
+    np.testing.assert_allclose(rs.root_quat, r1.root_quat, atol=1e-6)
+    # reference-state init: the scaled pose and joint velocities
+    q = np.asarray(ss.pipeline_state.qpos[env_s.qadr])
+    np.testing.assert_allclose(q - mean, k * (np.asarray(s1.pipeline_state.qpos[env_1.qadr]) - mean), atol=1e-5)
+    np.testing.assert_allclose(ss.pipeline_state.qvel[env_s.dadr], k * np.asarray(s1.pipeline_state.qvel[env_1.dadr]),
+                               rtol=1e-5, atol=1e-5)
+    # a turning reference: the scaled path bends as the clip's does (turned by the same heading)
+    w = 0.4
+    env_1w = GuideDogEnv(EnvConfig(episode=dataclasses.replace(ep, reference_yaw_rate=(w, w))))
+    env_sw = GuideDogEnv(EnvConfig(episode=dataclasses.replace(ep, reference_yaw_rate=(w, w), reference_rate=(k, k),
+                                                              reference_stride_share=1.0)))
+    e1w = env_1w.reset(jax.random.PRNGKey(0), start_phase=t0).info["env"]
+    esw = env_sw.reset(jax.random.PRNGKey(0), start_phase=t0).info["env"]
+    r1w, rsw = env_1w.reference(e1w, ts), env_sw.reference(esw, ts)
+    np.testing.assert_allclose(rsw.root_quat, r1w.root_quat, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(rsw.root_pos[:, :2] - rsw.root_pos[0, :2]),
+                               k * np.asarray(r1w.root_pos[:, :2] - r1w.root_pos[0, :2]), atol=1e-5)
+    # share 0.5: the rate and the stride each take sqrt(k); a command's rate is split likewise
+    env_h = GuideDogEnv(EnvConfig(episode=dataclasses.replace(ep, reference_rate=(0.6, 1.2), reference_stride_share=0.5,
+                                                             reference_command=True)))
+    exh = env_h.reset(jax.random.PRNGKey(0), start_phase=t0).info["env"]
+    assert float(exh.ref_rate) == 1.0 and float(exh.ref_stride) == 1.0  # commanded episodes start at 1
+    exh = env_h.command_reference(exh, 3, jnp.float32(0.64), jnp.float32(0.0))
+    assert float(exh.ref_rate) == pytest.approx(0.8) and float(exh.ref_stride) == pytest.approx(0.8)
+    with pytest.raises(GuidedogInputError, match="reference_stride_share"):
+        config_lib.override(EnvConfig(), ["episode.reference_stride_share=1.5"])
+
+
 def test_reference_yaw_rate_turns_the_reference_consistently():
     """episode.reference_yaw_rate = (w, w): within a cycle the reference heading turns w rad/s
     faster than the clip's, its positions move along its (turned) velocities, the reference

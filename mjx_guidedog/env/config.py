@@ -133,6 +133,15 @@ class EpisodeConfig:
     # 1 only falls at 0.9 and 1.1 (experiments/results/reference_speed/); training over a range is
     # how a base policy could learn more than one walking speed. Evaluation uses the clip's own (1).
     reference_rate: tuple[float, float] = (1.0, 1.0)
+    # How a speed factor k (the reference_rate draw, or a command's rate) is reached: the clip plays
+    # at k^(1 - share) (its stepping frequency) with its stride scaled by k^share (each joint's swing
+    # about the clip's mean pose and the root's horizontal progress and velocity; height and
+    # orientation as recorded), so the reference's speed is k x the clip's for any share. 0 (the
+    # default): playback rate alone, as before. 1: the clip's stepping frequency at every speed and
+    # a shorter or longer stride. Why: bases trained over clip rates walk the faster clips and fall
+    # on the slower ones, where each stance lasts longer; a dog slowing down shortens its stride as
+    # well as slowing its step. Reports keep "rate" for k.
+    reference_stride_share: float = 0.0
     # Turning reference: the clip's heading turns at U(lo, hi) rad/s per episode (> 0 = left), its
     # path bent into the matching arc. The reference is re-anchored to the robot at each cycle wrap
     # (0.63 s at rate 1), so the policy learns to turn at the commanded rate, not to hold an absolute
@@ -187,6 +196,8 @@ class EpisodeConfig:
             return "episode.reference_init_prob must be in [0, 1]"
         if not 0.0 < self.reference_rate[0] <= self.reference_rate[1]:
             return "episode.reference_rate must be [low, high] with 0 < low <= high"
+        if not 0.0 <= self.reference_stride_share <= 1.0:
+            return "episode.reference_stride_share must be in [0, 1] (0: playback rate only, 1: stride only)"
         if not self.reference_yaw_rate[0] <= self.reference_yaw_rate[1]:
             return "episode.reference_yaw_rate must be [low, high] (rad/s) with low <= high"
         if self.reference_range_env_steps < 0:

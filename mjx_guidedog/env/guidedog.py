@@ -73,6 +73,7 @@ class EnvExtras:
     episode_limit: jax.Array  # () int32 time limit of this episode (control steps)
     t_ref0: jax.Array  # () s, the clip time at the episode start (random start phase)
     ref_rate: jax.Array  # () playback rate of the clip this episode (episode.reference_rate)
+    ref_stride: jax.Array  # () stride scale of the reference (1 unless episode.reference_stride_share)
     ref_yaw_rate: jax.Array  # () rad/s the reference turns at this episode (episode.reference_yaw_rate)
     anchor: Anchor
     filt: control.FilterState
@@ -121,6 +122,10 @@ class GuideDogEnv(Env):
         # this straight progress into an arc and turns the sway about it with the heading
         ends = motion.frame_at(clip, jnp.asarray([0.0, self.clip_duration]))
         self.clip_mean_vel = np.asarray(ends.root_pos[1, :2] - ends.root_pos[0, :2]) / self.clip_duration
+        # the clip's mean joint pose over one cycle (rad): a stride-scaled reference
+        # (episode.reference_stride_share) scales each joint's swing about it
+        self.clip_mean_joints = np.asarray(clip.joints[:-1]).mean(0) if clip.num_frames > 1 \
+            else np.asarray(clip.joints[0])
         # gait force bank (only loaded when a mode uses it)
         gain, mask = 0.0, np.zeros(3)
         if cfg.perturb.mode in ("gait", "both"):
@@ -194,17 +199,22 @@ class GuideDogEnv(Env):
         bent into the arc (rotated by theta / 2, shortened by sinc(theta / 2): exact for straight
         motion at constant speed) and the sway about it turned by theta, so that the path's
         velocity is the clip's turned with the heading to within w x the sway (~0.01 m/s).
-        `frame`: the clip's frame at t_clip when the caller has it already."""
+        `frame`: the clip's frame at t_clip when the caller has it already. With a stride scale s
+        (episode.reference_stride_share) the displacement, the horizontal velocity and each joint's
+        swing about the clip's mean pose are s x the clip's."""
         f = motion.frame_at(self.clip, t_clip) if frame is None else frame
+        if self.striding:  # static: the clip's stride when off
+            f = self._stride(f, ex.ref_stride)
         a = ex.anchor
-        d = f.root_pos[..., :2] - a.clip_xy
+        d = (f.root_pos[..., :2] - a.clip_xy) * (ex.ref_stride if self.striding else 1.0)
         heading = jnp.broadcast_to(a.dyaw, jnp.shape(t_clip))
         spin = jnp.zeros(jnp.shape(t_clip) + (3,))
         if self.turning:  # static: the reference as before when off
             theta = self._turned(ex, t_clip)
             half = 0.5 * theta
             chord = jnp.sinc(half / jnp.pi)  # sin(half) / half, 1 at 0
-            progress = jnp.asarray(self.clip_mean_vel, jnp.float32) * (t_clip - a.clip_t)[..., None]
+            mean_vel = jnp.asarray(self.clip_mean_vel, jnp.float32) * (ex.ref_stride if self.striding else 1.0)
+            progress = mean_vel * (t_clip - a.clip_t)[..., None]
             d = Q.rotate_xy(half, progress * chord[..., None]) + Q.rotate_xy(theta, d - progress)
             heading = heading + theta
             spin = spin.at[..., 2].set(ex.ref_yaw_rate)
@@ -223,6 +233,27 @@ class GuideDogEnv(Env):
     def turning(self) -> bool:
         return self.cfg.episode.reference_yaw_rate != (0.0, 0.0)
 
+    @property
+    def striding(self) -> bool:
+        return self.cfg.episode.reference_stride_share > 0.0
+
+    def _stride(self, f: motion.RefFrame, s) -> motion.RefFrame:
+        """The clip's frame with its stride scaled by s: joints swing s x as far about the clip's
+        mean pose, at s x the joint and horizontal root velocity (the root's displacement is
+        scaled where it is anchored, in `reference`)."""
+        s = jnp.asarray(s)[..., None]
+        mean = jnp.asarray(self.clip_mean_joints, jnp.float32)
+        return f.replace(joints=mean + s * (f.joints - mean), joint_vel=f.joint_vel * s,
+                         root_lin_vel=f.root_lin_vel.at[..., :2].multiply(s))
+
+    def speed_split(self, k):
+        """Speed factor k (x the clip's speed) -> (playback rate, stride scale) =
+        (k^(1 - share), k^share), episode.reference_stride_share; (k, 1) when 0."""
+        share = self.cfg.episode.reference_stride_share
+        if share == 0.0:  # static
+            return k, jnp.ones_like(k)
+        return k ** (1.0 - share), k ** share
+
     def _turned(self, ex: EnvExtras, t_clip):
         """Heading the reference has turned since its anchor at clip time t_clip (rad)."""
         return ex.ref_yaw_rate * (t_clip - ex.anchor.clip_t) / ex.ref_rate
@@ -237,16 +268,19 @@ class GuideDogEnv(Env):
         return rate, yaw_rate
 
     def command_reference(self, ex: EnvExtras, steps, rate, yaw_rate) -> EnvExtras:
-        """From control step `steps` of the episode on, play the clip at `rate` turning at
-        `yaw_rate`, continuing from where the reference is now: re-anchored on the reference
-        itself (its position and heading at the current clip time), the start time shifted so
-        that the clip time is continuous. The cycle wrap still re-anchors it to the robot."""
+        """From control step `steps` of the episode on, play the clip at speed factor `rate`
+        (split into playback rate and stride by speed_split) turning at `yaw_rate`, continuing
+        from where the reference is now: re-anchored on the reference itself (its position and
+        heading at the current clip time), the start time shifted so that the clip time is
+        continuous. The cycle wrap still re-anchors it to the robot."""
         t = self.clip_time(ex, steps)
         f = motion.frame_at(self.clip, t)
         ref = self.reference(ex, t, frame=f)
         anchor = Anchor(robot_xy=ref.root_pos[:2], clip_xy=f.root_pos[:2], dyaw=self._heading(ex, t),
                         cycle=ex.anchor.cycle, clip_t=t)
-        return ex.replace(anchor=anchor, t_ref0=t - steps * self.ctrl_dt * rate, ref_rate=rate, ref_yaw_rate=yaw_rate)
+        rate, stride = self.speed_split(rate)
+        return ex.replace(anchor=anchor, t_ref0=t - steps * self.ctrl_dt * rate, ref_rate=rate,
+                          ref_stride=stride, ref_yaw_rate=yaw_rate)
 
     def _heading(self, ex: EnvExtras, t_clip):
         """The anchor heading offset (rad) that continues the reference's heading at clip time
@@ -347,9 +381,13 @@ class GuideDogEnv(Env):
         if ep.reference_range_env_steps > 0:  # static: the range curriculum from (1, 0) outwards
             frac = self._curriculum_progress(jnp.asarray(step_count, jnp.int32), ep.reference_range_env_steps)
             rate, yaw_rate = 1.0 + (rate - 1.0) * frac, yaw_rate * frac
+        speed = rate  # x the clip's speed: the reference's pace and the person's
+        rate, stride = self.speed_split(rate)
         p_ref = self.cfg.episode.reference_init_prob
         if p_ref > 0:  # static: no cost when off
             f = motion.frame_at(self.clip, t0)
+            if self.striding:  # static
+                f = self._stride(f, stride)
             q_ref = qpos.at[0:2].set(0.0).at[2].set(f.root_pos[2]).at[3:7].set(f.root_quat).at[self.qadr].set(f.joints)
             v_ref = jnp.zeros_like(qvel).at[0:3].set(f.root_lin_vel * rate).at[3:6].set(
                 Q.rotate_inv(f.root_quat, f.root_ang_vel) * rate
@@ -368,6 +406,7 @@ class GuideDogEnv(Env):
             episode_limit=self._episode_limit(step_count),
             t_ref0=t0,
             ref_rate=rate,
+            ref_stride=stride,
             ref_yaw_rate=yaw_rate,
             anchor=self._anchor(qpos, t0),
             filt=control.filter_init(q),
@@ -378,9 +417,9 @@ class GuideDogEnv(Env):
             torque=torque,
             torque_last=torque,
             handle_force=jnp.zeros(3),
-            # the person sets off at the clip's pace (its mean velocity at this rate, in the heading)
+            # the person sets off at the clip's pace (its mean velocity at this speed, in the heading)
             perturb=self.perturber.init(k_pert, torque, qpos[2], self._handle(qpos)[:2], yaw0,
-                                        Q.rotate_xy(yaw0, jnp.asarray(self.clip_mean_vel) * rate)),
+                                        Q.rotate_xy(yaw0, jnp.asarray(self.clip_mean_vel) * speed)),
             dr=dr,
             ep_return=jnp.asarray(0.0),
             classifier=jnp.asarray(0.0),
