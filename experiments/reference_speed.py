@@ -1,7 +1,8 @@
 """Can a pre-trained policy walk at another speed when its reference motion is played faster or slower?
 
     python experiments/reference_speed.py [--policy PATH] [--rates 0.6 0.8 1.0 1.2]
-        [--yaw-rates -0.4 0 0.4] [--anchors-per-cycle N] [--hold-heading RAD] [--episodes 100] [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
+        [--yaw-rates -0.4 0 0.4] [--stride-share S] [--anchors-per-cycle N] [--hold-heading RAD]
+        [--episodes 100] [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
 
 Following the person (issue: fine-tuning) means walking slower when pulled back and faster when
 pushed: 0.4 m/s slower and 0.3 m/s faster than the clip's 0.9 m/s in the reactive feedback model.
@@ -16,7 +17,11 @@ following has to come from a policy that changes its gait (the residual stage). 
 turning (the person's twist): `--yaw-rates` turns the reference at each rate (rad/s,
 episode.reference_yaw_rate, clip at rate 1) and measures the robot's own yaw rate; a policy
 pre-trained on a straight reference is not expected to follow, one pre-trained with a range of
-yaw rates should. `--anchors-per-cycle N` re-anchors the reference N times per stride
+yaw rates should. `--stride-share S` reaches each rate k's speed another way
+(episode.reference_stride_share): the clip plays at k^(1 - S) and its stride (joint swing about
+the clip's mean pose, root progress) is k^S x the clip's; S = 1 keeps the clip's stepping
+frequency at every speed. It runs in the env (what training over strides uses); the default, 0,
+plays a clip file at the rate, as every table here before it. `--anchors-per-cycle N` re-anchors the reference N times per stride
 (episode.anchors_per_cycle; default: the policy's own). `--hold-heading RAD` carries up to RAD of
 the reference-minus-robot heading error across each re-anchoring (episode.hold_heading_max_rad;
 default: the policy's own): with 0 every re-anchoring resets the turning reference's heading to
@@ -55,6 +60,8 @@ def parse_args(argv=None):
     p.add_argument("--rates", type=float, nargs="+", default=None, help="reference playback rates (1 = the clip)")
     p.add_argument("--yaw-rates", type=float, nargs="*", default=None,
                    help="reference yaw rates (rad/s, > 0 = left) to sweep at clip rate 1; none by default")
+    p.add_argument("--stride-share", type=float, default=0.0,
+                   help="of each rate k, k^S goes to the stride and k^(1-S) to the playback rate (0-1; default 0)")
     pt.add_anchoring_args(p)
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode")
@@ -65,6 +72,8 @@ def parse_args(argv=None):
     if a.episodes < 1 or a.steps < 1:
         p.error("--episodes and --steps must be >= 1")
     pt.check_anchoring_args(p, a)
+    if not 0.0 <= a.stride_share <= 1.0:
+        p.error("--stride-share must be in [0, 1]")
     if not a.rates or min(a.rates) <= 0:
         p.error("--rates must be one or more values > 0")
     if not a.policy.is_file():
@@ -118,13 +127,20 @@ def main(argv=None) -> int:
     src = json.loads(src_path.read_text())
     rows = []
     bar = Progress(len(a.rates) + len(a.yaw_rates), unit="settings", desc="reference speed / turn")
+    striding = pol.replace(env_config=dataclasses.replace(pol.env_config, episode=dataclasses.replace(
+        pol.env_config.episode, reference_stride_share=a.stride_share)))
     with tempfile.TemporaryDirectory() as tmp:
         for rate in a.rates:
-            clip_file = Path(tmp) / f"clip_x{rate:g}.txt"
-            clip_file.write_text(json.dumps(dict(src, FrameDuration=src["FrameDuration"] / rate)))
-            ref_speed = float(forward_speed(load_clip(clip_file)))
-            played = pol.replace(env_config=dataclasses.replace(pol.env_config, motion_file=str(clip_file)))
-            s = evaluate_policy(played, episodes=a.episodes, steps=a.steps, perturb="none", dr=False, seed=a.seed)
+            if a.stride_share > 0:  # the env's speed split
+                ref_speed = float(forward_speed(load_clip(src_path))) * rate
+                s = evaluate_policy(striding, episodes=a.episodes, steps=a.steps, perturb="none", dr=False,
+                                    seed=a.seed, reference_rate=rate)
+            else:  # the clip file at the rate, as before the stride option
+                clip_file = Path(tmp) / f"clip_x{rate:g}.txt"
+                clip_file.write_text(json.dumps(dict(src, FrameDuration=src["FrameDuration"] / rate)))
+                ref_speed = float(forward_speed(load_clip(clip_file)))
+                played = pol.replace(env_config=dataclasses.replace(pol.env_config, motion_file=str(clip_file)))
+                s = evaluate_policy(played, episodes=a.episodes, steps=a.steps, perturb="none", dr=False, seed=a.seed)
             rows.append({"rate": rate, "reference_speed": ref_speed, "forward_speed": s["forward_speed"]["mean"],
                          "fell": s["fell"]["mean"], "episode_length": s["episode_length"]["mean"],
                          "walking_rate": s["walking_rate"], "summary": s})
@@ -140,9 +156,12 @@ def main(argv=None) -> int:
     wall = time.time() - t0
     a.out_dir.mkdir(parents=True, exist_ok=True)
     plot(rows, yaw_rows, a.out_dir / "reference_speed.png")
+    how = ("played at each rate (FrameDuration / rate)" if a.stride_share == 0 else
+           f"at each speed factor k: played at k^{1 - a.stride_share:g} with its stride scaled by k^{a.stride_share:g} "
+           "(episode.reference_stride_share)")
     lines = ["# A pre-trained policy on its reference clip played at other rates", "",
              *pt.run_header(machine, device, wall),
-             f"Policy `{shown}`; clip `{src_path.name}` played at each rate (FrameDuration / rate); "
+             f"Policy `{shown}`; clip `{src_path.name}` {how}; "
              f"{a.episodes} episodes x {a.steps} control steps per rate, no perturbation, DR off, deterministic "
              f"policy, seed {a.seed}, {a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error (experiments/reference_speed.py). Walking: reached the step limit at a mean "
              "forward speed within 20% of the reference's.", "",
@@ -164,7 +183,7 @@ def main(argv=None) -> int:
     (a.out_dir / "reference_speed.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "policy": shown,
          "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "anchors_per_cycle": a.anchors_per_cycle,
-         "hold_heading_max_rad": a.hold_heading_max_rad, "rows": rows,
+         "hold_heading_max_rad": a.hold_heading_max_rad, "stride_share": a.stride_share, "rows": rows,
          "yaw_rows": yaw_rows}, indent=2))
     print(f"wrote {a.out_dir / 'reference_speed.md'} ({wall:.0f} s)")
     return 0

@@ -33,9 +33,13 @@ PERTURBS = ("none", "gait", "random", "both")
 
 def evaluate_policy(policy, episodes: int = 100, steps: int = 600, perturb: str = "gait",
                     gait_split: str = "heldout", gait_gain_scale: float = 1.0, push_scale: float = 1.0,
-                    dr: bool = False, seed: int = 0, reference_yaw_rate: float = 0.0) -> dict:
+                    dr: bool = False, seed: int = 0, reference_yaw_rate: float = 0.0,
+                    reference_rate: float = 1.0) -> dict:
     """Summary dict (see evaluation.summarize) of `episodes` episodes of `policy` (policy.Policy).
-    reference_yaw_rate (rad/s): the reference turns at this rate (a turning policy's command)."""
+    reference_yaw_rate (rad/s): the reference turns at this rate (a turning policy's command).
+    reference_rate: the reference's speed factor (x the clip's; episode.reference_rate, reached
+    as the policy's episode.reference_stride_share says); the walking criterion's speed is the
+    clip's x this."""
     from .env import GuideDogEnv
     from .motion import forward_speed
 
@@ -45,16 +49,19 @@ def evaluate_policy(policy, episodes: int = 100, steps: int = 600, perturb: str 
         cfg.perturb, gait_gain_scale=cfg.perturb.gait_gain_scale * gait_gain_scale,
         push_force_n=(lo * push_scale, hi * push_scale)),
         episode=dataclasses.replace(cfg.episode, reference_yaw_rate=(reference_yaw_rate, reference_yaw_rate)))
+    if reference_rate != 1.0:  # else the config's own (a commanded policy keeps its range)
+        cfg = dataclasses.replace(cfg, episode=dataclasses.replace(cfg.episode,
+                                                                   reference_rate=(reference_rate, reference_rate)))
     env = GuideDogEnv(cfg, num_envs=episodes)
     run = make_evaluator(env, episodes, steps, lambda pol, obs, key: pol.act(obs))
     t0 = time.time()
     per = jax.device_get(run(policy, jax.random.PRNGKey(seed)))
-    out = summarize(per, clip_speed=float(forward_speed(env.clip)), max_step_reward=cfg.reward.max_step_reward,
+    out = summarize(per, clip_speed=float(forward_speed(env.clip)) * reference_rate, max_step_reward=cfg.reward.max_step_reward,
                     steps=steps)
     out["wall_time_s"] = time.time() - t0
     out["settings"] = {"episodes": episodes, "steps": steps, "perturb": perturb, "gait_split": gait_split,
                        "gait_gain_scale": gait_gain_scale, "push_scale": push_scale, "dr": dr, "seed": seed,
-                       "reference_yaw_rate": reference_yaw_rate,
+                       "reference_yaw_rate": reference_yaw_rate, "reference_rate": reference_rate,
                        "device": jax.devices()[0].device_kind}
     return out
 

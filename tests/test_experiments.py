@@ -388,7 +388,17 @@ def test_reference_speed_tiny(tmp_path):
     assert "Command: `python experiments/reference_speed.py --tiny" in md and len(_rows(md)) == 5
     assert "| +0.40 |" in md
     assert _png_ok(out / "reference_speed.png")
-    for bad in (["--rates", "0"], ["--policy", str(tmp_path / "nope.msgpack")]):
+    # --stride-share 1: the env's stride-scaled reference at speed factor 0.8 (the same reference
+    # speed as the clip at rate 0.8, the walking criterion's speed with it)
+    r = _script("reference_speed.py", "--tiny", "--stride-share", "1", "--rates", "0.8", "--yaw-rates",
+                "--out-dir", tmp_path / "stride")
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    st = json.loads((tmp_path / "stride" / "reference_speed.json").read_text())
+    (row,) = st["rows"]
+    assert st["stride_share"] == 1.0 and row["summary"]["settings"]["reference_rate"] == 0.8
+    assert abs(row["reference_speed"] - rows[0.8]["reference_speed"]) < 2e-3
+    assert "stride scaled by k^1" in (tmp_path / "stride" / "reference_speed.md").read_text()
+    for bad in (["--rates", "0"], ["--policy", str(tmp_path / "nope.msgpack")], ["--stride-share", "1.5"]):
         r = _script("reference_speed.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 

@@ -332,7 +332,8 @@ class ResidualTrainer(MeshParallel):
                  "ep_return_sum": nxt.metrics["episode_return"], "ep_length_sum": nxt.metrics["episode_length"],
                  "forward_speed": nxt.metrics["forward_speed"], "unstable": nxt.metrics["unstable"],
                  "handle_force": nxt.metrics["handle_force"], "residual": correction_size(a, a_base),
-                 "ref_rate": nxt.info["env"].ref_rate, "ref_yaw_rate": jnp.abs(nxt.info["env"].ref_yaw_rate),
+                 # the reference's speed factor (x the clip's; the playback rate unless stride-scaled)
+                 "ref_rate": nxt.info["env"].ref_rate * nxt.info["env"].ref_stride, "ref_yaw_rate": jnp.abs(nxt.info["env"].ref_yaw_rate),
                  "p_human_sum": p_next * lab, "p_other_sum": p_next * (1 - lab), "human_steps": lab}
             return (nxt, cls_carry, fring, lring, age), (tr, m)
 
