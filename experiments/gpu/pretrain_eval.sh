@@ -4,7 +4,8 @@
 # under the held-out people's gait force (100 episodes x 600 steps, DR off).
 # Example with several reference speeds: SET='--set env.episode.reference_rate=[0.6,1.2]' REFSPEED=1
 # (YAWS="-0.4 -0.2 0 0.2 0.4" with REFSPEED=1 also sweeps turning references, for runs with
-# env.episode.reference_yaw_rate). MIRROR_PROBE=1 adds experiments/mirror_probe.py on the policy.
+# env.episode.reference_yaw_rate; REFSPEED_ARGS passes more flags to reference_speed.py, e.g.
+# '--stride-share 1 --rates 0.6 0.8 1.0 1.2' for runs with env.episode.reference_stride_share). MIRROR_PROBE=1 adds experiments/mirror_probe.py on the policy.
 # What comes back: $OUT/policy.msgpack and $OUT/results.tgz (everything else: device.txt, logs,
 # config, metrics, evals, probes). The device tool returns at most 8 files, so one tarball; it is
 # packed even when a step runs out of time: every step after the training gets what is left of
@@ -35,7 +36,7 @@ if [ -n "${MIRROR_PROBE:-}" ]; then
 fi
 # REFSPEED=1: also the policy on its clip played at 0.5-1.2x (for runs with env.episode.reference_rate)
 if [ -n "${REFSPEED:-}" ]; then
-  timeout -k 15 $(left) python3 experiments/reference_speed.py --policy $RUN/policy.msgpack --out-dir $RES/reference_speed ${YAWS:+--yaw-rates $YAWS} > $RES/reference_speed.log 2>&1
+  timeout -k 15 $(left) python3 experiments/reference_speed.py --policy $RUN/policy.msgpack --out-dir $RES/reference_speed ${YAWS:+--yaw-rates $YAWS} ${REFSPEED_ARGS:-} > $RES/reference_speed.log 2>&1
 fi
 echo "done at ${SECONDS}s" >> $RES/train.log
 (cd $RES && tar czf $OUT/results.tgz *)
