@@ -18,6 +18,9 @@ WALL=${WALL:-480}
 LIMIT=${LIMIT:-570}
 RUN=/tmp/pretrain-$VARIANT-s$SEED  # paper_tables.py's run name: the result can go into its RUNS_DIR
 RES=/tmp/pretrain-eval-results && rm -rf $RES && mkdir -p $RES
+# results.tgz is re-packed after every step, so a call the device tool cuts short (a session with
+# less device time left than its limit) still returns what was done
+pack() { (cd $RES && tar czf $OUT/results.tgz.part * && mv $OUT/results.tgz.part $OUT/results.tgz); }
 left() { echo $(( LIMIT - SECONDS > 25 ? LIMIT - SECONDS - 20 : 5 )); }  # s for the next step: 15 s to be killed after a TERM, 5 s to pack
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $RES/device.txt
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >> $RES/device.txt
@@ -28,8 +31,11 @@ for f in config.json metrics.jsonl final_eval.json random_policy_eval.json learn
   cp $RUN/$f $RES/ 2>/dev/null
 done
 cp $RUN/policy.msgpack $OUT/ 2>/dev/null
+pack
 timeout -k 15 $(left) python3 -m mjx_guidedog.evaluate $RUN --perturb none --out $RES/eval_none > $RES/eval_none.log 2>&1
+pack
 timeout -k 15 $(left) python3 -m mjx_guidedog.evaluate $RUN --perturb gait --gait-split heldout --out $RES/eval_gait_heldout > $RES/eval_gait.log 2>&1
+pack
 # MIRROR_PROBE=1: also the policy's gait symmetry and mirror blend (for runs with redq.mirror_weight)
 if [ -n "${MIRROR_PROBE:-}" ]; then
   timeout -k 15 $(left) python3 experiments/mirror_probe.py --policy $RUN/policy.msgpack --out-dir $RES/mirror_probe > $RES/mirror_probe.log 2>&1
@@ -39,5 +45,5 @@ if [ -n "${REFSPEED:-}" ]; then
   timeout -k 15 $(left) python3 experiments/reference_speed.py --policy $RUN/policy.msgpack --out-dir $RES/reference_speed ${YAWS:+--yaw-rates $YAWS} ${REFSPEED_ARGS:-} > $RES/reference_speed.log 2>&1
 fi
 echo "done at ${SECONDS}s" >> $RES/train.log
-(cd $RES && tar czf $OUT/results.tgz *)
+pack
 tail -3 $RES/train.log; cat $RES/eval_none/eval.md $RES/eval_gait_heldout/eval.md 2>/dev/null | grep "^| /"
