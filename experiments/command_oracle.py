@@ -1,7 +1,8 @@
 """How well could a base policy follow the person if its reference were commanded perfectly?
 
     python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
-        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--hold-heading RAD] [--mirror] [--net]
+        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--hold-heading RAD] [--stride-share S]
+        [--mirror] [--net]
         [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
 
 The residual stage can command the base's reference (env.episode.reference_command: the clip's
@@ -18,7 +19,9 @@ the residual preset's 30 N), as the residual runs with a lower cap do. `--anchor
 re-anchors the reference twice per cycle (episode.anchors_per_cycle); unset, the base's own.
 `--hold-heading RAD` keeps up to RAD of the reference-minus-robot heading error across each
 re-anchoring (episode.hold_heading_max_rad); unset, the base's own. With 0 a yaw command is reset
-at every re-anchoring, so with two per cycle it can barely turn the reference.
+at every re-anchoring, so with two per cycle it can barely turn the reference. `--stride-share S`
+reaches a commanded speed factor k with the clip at k^(1 - S) and its stride x k^S
+(episode.reference_stride_share; unset, the base's own): 1 keeps the clip's stepping frequency.
 `--mirror` adds the base's mirror image M_a pi(M_o s) (mjx_guidedog/mirror.py), alone and with the
 same oracle commands (the command is the env's input, so the mirror image gets it unchanged): in a
 left-right symmetric env its twist-left column is the base's twist-right one and back, so where
@@ -192,7 +195,9 @@ def main(argv=None) -> int:
              f"{a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error, "
              f"start phase {'uniform over the whole cycle' if a.mirror else 'the env default'}, deterministic "
              f"policy, seed {a.seed}, the same episodes for every row). Command ranges: clip rate {a.rates[0]:g}-"
-             f"{a.rates[1]:g}, yaw rate {a.yaw_rates[0]:+g} to {a.yaw_rates[1]:+g} rad/s; the oracle gives the "
+             f"{a.rates[1]:g}" + (f" (speed factor: clip rate k^{1 - a.reference_stride_share:g}, stride "
+                                 f"k^{a.reference_stride_share:g})" if a.reference_stride_share else "")
+             + f", yaw rate {a.yaw_rates[0]:+g} to {a.yaw_rates[1]:+g} rad/s; the oracle gives the "
              "intent's command x gain while the force acts (experiments/command_oracle.py).", "",
              "| controller | mean handle force (N) | moved the commanded way | "
              + ("net of the base's twin | " if a.net else "") + "ended early | "
@@ -214,7 +219,8 @@ def main(argv=None) -> int:
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
          "policy": pt.repo_path(a.policy), "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rates": a.rates,
          "yaw_rates": a.yaw_rates, "gains": a.gains, "force_cap_n": cap, "anchors_per_cycle": a.anchors_per_cycle,
-         "hold_heading_max_rad": a.hold_heading_max_rad, "net_of_base_twin": a.net, "results": results}, indent=2))
+         "hold_heading_max_rad": a.hold_heading_max_rad, "reference_stride_share": a.reference_stride_share,
+         "net_of_base_twin": a.net, "results": results}, indent=2))
     print(f"wrote {a.out_dir / 'command_oracle.md'} ({wall:.0f} s)")
     return 0
 

@@ -20,8 +20,9 @@ pre-trained on a straight reference is not expected to follow, one pre-trained w
 yaw rates should. `--stride-share S` reaches each rate k's speed another way
 (episode.reference_stride_share): the clip plays at k^(1 - S) and its stride (joint swing about
 the clip's mean pose, root progress) is k^S x the clip's; S = 1 keeps the clip's stepping
-frequency at every speed. It runs in the env (what training over strides uses); the default, 0,
-plays a clip file at the rate, as every table here before it. `--anchors-per-cycle N` re-anchors the reference N times per stride
+frequency at every speed; default: the policy's own (0 for every base so far). It runs in the env
+(what training over strides uses); with 0 a clip file is played at the rate, as for every table
+here before the option. `--anchors-per-cycle N` re-anchors the reference N times per stride
 (episode.anchors_per_cycle; default: the policy's own). `--hold-heading RAD` carries up to RAD of
 the reference-minus-robot heading error across each re-anchoring (episode.hold_heading_max_rad;
 default: the policy's own): with 0 every re-anchoring resets the turning reference's heading to
@@ -60,8 +61,6 @@ def parse_args(argv=None):
     p.add_argument("--rates", type=float, nargs="+", default=None, help="reference playback rates (1 = the clip)")
     p.add_argument("--yaw-rates", type=float, nargs="*", default=None,
                    help="reference yaw rates (rad/s, > 0 = left) to sweep at clip rate 1; none by default")
-    p.add_argument("--stride-share", type=float, default=0.0,
-                   help="of each rate k, k^S goes to the stride and k^(1-S) to the playback rate (0-1; default 0)")
     pt.add_anchoring_args(p)
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode")
@@ -72,8 +71,6 @@ def parse_args(argv=None):
     if a.episodes < 1 or a.steps < 1:
         p.error("--episodes and --steps must be >= 1")
     pt.check_anchoring_args(p, a)
-    if not 0.0 <= a.stride_share <= 1.0:
-        p.error("--stride-share must be in [0, 1]")
     if not a.rates or min(a.rates) <= 0:
         p.error("--rates must be one or more values > 0")
     if not a.policy.is_file():
@@ -117,7 +114,7 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
-    # another anchoring or heading hold than the one the policy was trained with
+    # another anchoring, heading hold or stride share than the one the policy was trained with
     given = {k: getattr(a, k) for k in pt.ANCHORING_FLAGS if getattr(a, k) is not None}
     pol = pol.replace(env_config=dataclasses.replace(pol.env_config, episode=dataclasses.replace(
         pol.env_config.episode, **given)))
@@ -127,13 +124,11 @@ def main(argv=None) -> int:
     src = json.loads(src_path.read_text())
     rows = []
     bar = Progress(len(a.rates) + len(a.yaw_rates), unit="settings", desc="reference speed / turn")
-    striding = pol.replace(env_config=dataclasses.replace(pol.env_config, episode=dataclasses.replace(
-        pol.env_config.episode, reference_stride_share=a.stride_share)))
     with tempfile.TemporaryDirectory() as tmp:
         for rate in a.rates:
-            if a.stride_share > 0:  # the env's speed split
+            if a.reference_stride_share > 0:  # the env's speed split
                 ref_speed = float(forward_speed(load_clip(src_path))) * rate
-                s = evaluate_policy(striding, episodes=a.episodes, steps=a.steps, perturb="none", dr=False,
+                s = evaluate_policy(pol, episodes=a.episodes, steps=a.steps, perturb="none", dr=False,
                                     seed=a.seed, reference_rate=rate)
             else:  # the clip file at the rate, as before the stride option
                 clip_file = Path(tmp) / f"clip_x{rate:g}.txt"
@@ -156,8 +151,9 @@ def main(argv=None) -> int:
     wall = time.time() - t0
     a.out_dir.mkdir(parents=True, exist_ok=True)
     plot(rows, yaw_rows, a.out_dir / "reference_speed.png")
-    how = ("played at each rate (FrameDuration / rate)" if a.stride_share == 0 else
-           f"at each speed factor k: played at k^{1 - a.stride_share:g} with its stride scaled by k^{a.stride_share:g} "
+    share = a.reference_stride_share
+    how = ("played at each rate (FrameDuration / rate)" if share == 0 else
+           f"at each speed factor k: played at k^{1 - share:g} with its stride scaled by k^{share:g} "
            "(episode.reference_stride_share)")
     lines = ["# A pre-trained policy on its reference clip played at other rates", "",
              *pt.run_header(machine, device, wall),
@@ -183,7 +179,7 @@ def main(argv=None) -> int:
     (a.out_dir / "reference_speed.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "policy": shown,
          "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "anchors_per_cycle": a.anchors_per_cycle,
-         "hold_heading_max_rad": a.hold_heading_max_rad, "stride_share": a.stride_share, "rows": rows,
+         "hold_heading_max_rad": a.hold_heading_max_rad, "stride_share": a.reference_stride_share, "rows": rows,
          "yaw_rows": yaw_rows}, indent=2))
     print(f"wrote {a.out_dir / 'reference_speed.md'} ({wall:.0f} s)")
     return 0

@@ -23,8 +23,10 @@ reference at phase P of the clip's cycle instead of at its wrap (episode.anchor_
 mirror image is the clip half a cycle later, so a difference that comes from where the anchor
 sits swaps sides at P = 0.5. `--anchors-per-cycle N` re-anchors N times per cycle, from P on (2 is
 a mirror-symmetric set). `--hold-heading RAD` keeps up to RAD of the reference's heading error
-across each re-anchoring (episode.hold_heading_max_rad). All three default to the base policy's own
-(1, 0 and 0 rad for the bases trained before those fields existed), not the residual run's.
+across each re-anchoring (episode.hold_heading_max_rad). `--stride-share S` sets
+episode.reference_stride_share (how a commanded speed is reached; no twist uses it). All four
+default to the base policy's own (1, 0, 0 rad and 0 for the bases trained before those fields
+existed), not the residual run's.
 
 It also runs a standing robot (action 0, the default pose; at least 64 episodes) under a constant
 3 N twist. There the yaw after 4 s under twist left should be minus that under twist right: the

@@ -404,9 +404,10 @@ def test_reference_speed_tiny(tmp_path):
 
 
 def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
-    """A base trained with two re-anchorings per cycle is probed with two unless told otherwise: the
-    command oracle and the reference-speed sweep read episode.anchors_per_cycle from the policy.
-    (Also the oracle's --mirror rows.)"""
+    """A base trained with two re-anchorings per cycle and stride-scaled speeds is probed with them
+    unless told otherwise: the command oracle and the reference-speed sweep read
+    episode.anchors_per_cycle and reference_stride_share from the policy. (Also the oracle's
+    --mirror rows.)"""
     sys.path.insert(0, str(EXP))
     try:
         import paper_tables as pt
@@ -416,6 +417,7 @@ def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
 
     actor, normalizer, meta = checkpoint.load_policy(pt.WALKING)
     meta["env"]["episode"]["anchors_per_cycle"] = 2
+    meta["env"]["episode"]["reference_stride_share"] = 1.0
     two = tmp_path / "anchors2.msgpack"
     checkpoint.save_policy(two, actor, normalizer, meta)
     r = _script("command_oracle.py", "--tiny", "--policy", two, "--episodes", 2, "--steps", 40, "--mirror",
@@ -423,6 +425,8 @@ def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((tmp_path / "co" / "command_oracle.json").read_text())
     assert res["anchors_per_cycle"] == 2 and res["hold_heading_max_rad"] == 0.0  # the policy's own
+    assert res["reference_stride_share"] == 1.0
+    assert "(speed factor: clip rate k^0, stride k^1)" in (tmp_path / "co" / "command_oracle.md").read_text()
     # --mirror: the mirror image alone and with the oracle's commands, a different policy in the same episodes
     res = res["results"]
     assert set(res) == {"base", "oracle x1", "mirror image", "mirror image oracle x1"}
@@ -436,14 +440,15 @@ def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((out / "reference_speed.json").read_text())
     assert res["anchors_per_cycle"] == 2 and res["hold_heading_max_rad"] == 0.0  # the policy's own
+    assert res["stride_share"] == 1.0
     out = tmp_path / "rs_set"
     r = _script("reference_speed.py", "--tiny", "--policy", two, "--rates", "1.0", "--yaw-rates", "--anchors-per-cycle", "1",
-                "--hold-heading", "0.3", "--out-dir", out)
+                "--hold-heading", "0.3", "--stride-share", "0", "--out-dir", out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((out / "reference_speed.json").read_text())
-    assert res["anchors_per_cycle"] == 1 and res["hold_heading_max_rad"] == 0.3
+    assert res["anchors_per_cycle"] == 1 and res["hold_heading_max_rad"] == 0.3 and res["stride_share"] == 0.0
     assert "keeping up to 0.3 rad of heading error" in (out / "reference_speed.md").read_text()
-    for bad in (["--anchors-per-cycle", "0"], ["--hold-heading", "4"]):
+    for bad in (["--anchors-per-cycle", "0"], ["--hold-heading", "4"], ["--stride-share", "-1"]):
         r = _script("reference_speed.py", "--tiny", *bad, "--out-dir", tmp_path / "x")
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
