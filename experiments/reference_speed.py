@@ -124,10 +124,11 @@ def main(argv=None) -> int:
     src = json.loads(src_path.read_text())
     rows = []
     bar = Progress(len(a.rates) + len(a.yaw_rates), unit="settings", desc="reference speed / turn")
+    clip_speed = float(forward_speed(load_clip(src_path)))  # m/s, the clip as recorded
     with tempfile.TemporaryDirectory() as tmp:
         for rate in a.rates:
             if a.reference_stride_share > 0:  # the env's speed split
-                ref_speed = float(forward_speed(load_clip(src_path))) * rate
+                ref_speed = clip_speed * rate
                 s = evaluate_policy(pol, episodes=a.episodes, steps=a.steps, perturb="none", dr=False,
                                     seed=a.seed, reference_rate=rate)
             else:  # the clip file at the rate, as before the stride option

@@ -203,18 +203,18 @@ class GuideDogEnv(Env):
         (episode.reference_stride_share) the displacement, the horizontal velocity and each joint's
         swing about the clip's mean pose are s x the clip's."""
         f = motion.frame_at(self.clip, t_clip) if frame is None else frame
+        stride = 1.0
         if self.striding:  # static: the clip's stride when off
-            f = self._stride(f, ex.ref_stride)
+            f, stride = self._stride(f, ex.ref_stride), ex.ref_stride
         a = ex.anchor
-        d = (f.root_pos[..., :2] - a.clip_xy) * (ex.ref_stride if self.striding else 1.0)
+        d = (f.root_pos[..., :2] - a.clip_xy) * stride
         heading = jnp.broadcast_to(a.dyaw, jnp.shape(t_clip))
         spin = jnp.zeros(jnp.shape(t_clip) + (3,))
         if self.turning:  # static: the reference as before when off
             theta = self._turned(ex, t_clip)
             half = 0.5 * theta
             chord = jnp.sinc(half / jnp.pi)  # sin(half) / half, 1 at 0
-            mean_vel = jnp.asarray(self.clip_mean_vel, jnp.float32) * (ex.ref_stride if self.striding else 1.0)
-            progress = mean_vel * (t_clip - a.clip_t)[..., None]
+            progress = jnp.asarray(self.clip_mean_vel, jnp.float32) * stride * (t_clip - a.clip_t)[..., None]
             d = Q.rotate_xy(half, progress * chord[..., None]) + Q.rotate_xy(theta, d - progress)
             heading = heading + theta
             spin = spin.at[..., 2].set(ex.ref_yaw_rate)
