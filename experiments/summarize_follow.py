@@ -94,7 +94,8 @@ def tables(res: dict, names) -> list[str]:
             dec = f.get(it + "_decoded")  # a residual with an intent decoder
             why += "" if dec is None else f"; decoded {dec:.0%}"
             net = f.get(it + "_net_along")  # written since the force-free twin was run
-            net = "" if net is None else f" (net {net:+.3f})"
+            won = f.get(it + "_net_followed")  # the commanded way net, per intent; written since 2026-12-24
+            net = "" if net is None else f" (net {net:+.3f}" + ("" if won is None else f", {won:.0%} the commanded way") + ")"
             cells.append(f"{n_ep} ep" if force is None else f"{n_ep} ep; {force:.2f} N; {along:+.3f}{net}{why}")
         lines.append(f"| {it} | " + " | ".join(cells) + " |")
     return lines

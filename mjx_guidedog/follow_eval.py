@@ -26,7 +26,7 @@ Net of the unaided motion (evaluate_controller, follow_summary's `unaided`): the
 again with the force capped at 0 N (same key: the same start phases, intents and hand path, and the
 same first second, so the pair differs only by the force), and per intent the mean of along_command
 minus the twin's (`<intent>_net_along`) and `net_followed_rate`, the fraction of episodes whose net
-is > 0. Why: a base that speeds up by itself after the first second (the two-anchor H200 base,
+is > 0 (per intent `<intent>_net_followed`, to show which intents the misses are in). Why: a base that speeds up by itself after the first second (the two-anchor H200 base,
 +0.29 m/s with no force, experiments/results/command_oracle/mirror_yaw_anchors2_cap0001_mirror/)
 scores every push forward as followed and every pull back as not, whatever the force did. Each
 controller's own twin: for a deployable one (base, fine-tuned, residual reading the classifier or
@@ -189,6 +189,8 @@ def follow_summary(per: dict, steps: int, unaided: dict | None = None) -> dict:
         out[f"{name}_episodes"] = int(m.sum())
         if unaided is not None:
             out[f"{name}_net_along"] = float(net[m & both].mean()) if (m & both).any() else float("nan")
+            # which intent the misses are in: net_followed_rate over this intent's episodes
+            out[f"{name}_net_followed"] = float((net[m & both] > 0).mean()) if (m & both).any() else float("nan")
         if "intent_decoded" in per:
             out[f"{name}_decoded"] = decoded(m)
         out[f"{name}_falls"] = {c: int((m & (per["fall_cause"] == j)).sum()) for j, c in enumerate(FALL_CAUSES)}

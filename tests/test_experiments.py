@@ -829,3 +829,10 @@ def test_summarize_follow_shows_the_correction_rows_only_where_recorded(tmp_path
     assert [v for k, v in rows.items() if "net of their force-free twin" in k] == [["0.500", "0.500"]]
     assert "(net -0.250)" in rows["pull_back"][0] and "(net +0.125)" in rows["pull_back"][1]
     assert "(net" not in rows["push_forward"][0]
+    assert "commanded way)" not in rows["pull_back"][0]  # a file written before the per-intent rate
+    res["residual"]["follow"]["pull_back_net_followed"] = 0.75
+    (new / "follow_eval.json").write_text(json.dumps(res))
+    r = _script("summarize_follow.py", new, "--command", "c", "--machine", "m", timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = {row[0]: row[1:] for row in _rows((new / "follow_summary.md").read_text())}
+    assert "(net +0.125, 75% the commanded way)" in rows["pull_back"][1] and "commanded way)" not in rows["pull_back"][0]

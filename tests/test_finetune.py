@@ -410,6 +410,29 @@ def test_follow_evaluation_measures_force_and_direction(base_policy):
     assert sum(s["fall_causes"].values()) == int(early.sum())
 
 
+def test_follow_summary_nets_each_intent_against_its_twin():
+    """Hand-made arrays: the net rows are the motion minus the force-free twin's, per intent and in
+    all; an episode whose twin had no feedback counts in neither."""
+    from mjx_guidedog import follow_eval
+
+    def per(along, fb):
+        n = len(along)
+        return {"feedback_steps": np.asarray(fb), "along_command": np.asarray(along, np.float32),
+                "force": np.ones(n, np.float32), "followed": (np.asarray(along) > 0).astype(np.float32),
+                "intent": np.asarray([0, 0, 0, 1, 1, 2]), "episode_length": np.full(n, 60),
+                "fall_cause": np.full(n, -1)}
+
+    # pull back: net +0.1, -0.1, +0.3 -> 2 of 3; push forward: net -0.2 and (twin without feedback)
+    # excluded -> 0 of 1; twist left: +0.5 -> 1 of 1
+    s = follow_eval.follow_summary(per([0.2, 0.0, 0.4, 0.1, 0.9, 0.5], [5] * 6),
+                                   60, unaided=per([0.1, 0.1, 0.1, 0.3, 0.0, 0.0], [5, 5, 5, 5, 0, 5]))
+    assert s["pull_back_net_followed"] == pytest.approx(2 / 3) and s["pull_back_net_along"] == pytest.approx(0.1)
+    assert s["push_forward_net_followed"] == 0.0 and s["push_forward_net_along"] == pytest.approx(-0.2)
+    assert s["twist_left_net_followed"] == 1.0 and np.isnan(s["twist_right_net_followed"])
+    assert s["net_followed_rate"] == pytest.approx(3 / 5)
+    assert "pull_back_net_followed" not in follow_eval.follow_summary(per([0.2] * 6, [5] * 6), 60)
+
+
 def test_follow_evaluation_measures_the_deterministic_correction(base_policy):
     """A controller that adds a known offset to its base action: the evaluation's correction is
     that offset, during the feedback and before it; a controller with no base action records none."""
