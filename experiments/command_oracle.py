@@ -204,14 +204,15 @@ def main(argv=None) -> int:
              + " | ".join(f"{n.replace('_', ' ')}: force N / along" + (" (net)" if a.net else "") for n in INTENTS) + " |",
              "|---|---|---|" + ("---|" if a.net else "") + "---|" + "---|" * len(INTENTS)]
     for label, s in results.items():
-        net = lambda n: f" ({_num(s[f'{n}_net_along'], '+.2f')})" if a.net else ""
+        net = lambda n: f" ({_num(s[f'{n}_net_along'], '+.2f')}, {_num(s[f'{n}_net_followed'], '.0%')})" if a.net else ""
         per_intent = " | ".join(f"{_num(s[f'{n}_force'], '.1f')} / {_num(s[f'{n}_along'], '+.2f')}{net(n)}" for n in INTENTS)
         lines.append(f"| {label} | {_num(s['force']['mean'], '.1f')} | {_num(s['followed_rate'], '.2f')} | "
                      + (f"{_num(s['net_followed_rate'], '.2f')} | " if a.net else "")
                      + f"{_num(s['fell_rate'], '.2f')} | {per_intent} |")
     lines += ["", "Along the command: pull / push in m/s of velocity change the way the hand moves, twist in rad "
               "of heading change the way it pulls (> 0 = followed)"
-              + ("; in brackets net of the base alone in the force-free twin of the same episodes (--net)" if a.net else "")
+              + ("; in brackets net of the base alone in the force-free twin of the same episodes (--net), and the "
+                 "intent's episodes that moved the commanded way net" if a.net else "")
               + ".", "",
               "![command oracle](command_oracle.png)", ""]
     (a.out_dir / "command_oracle.md").write_text("\n".join(lines))

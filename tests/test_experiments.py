@@ -496,6 +496,8 @@ def test_command_oracle_tiny(tmp_path):
     assert shown and all(0.0 <= s["net_followed_rate"] <= 1.0 for s in net["results"].values())
     # the twin moved by itself, so the net differs from the raw motion
     assert any(base[f"{n}_net_along"] != base[f"{n}_along"] for n in shown)
+    assert all(0.0 <= base[f"{n}_net_followed"] <= 1.0 for n in shown)
+    assert re.search(r"\([+-]\d\.\d\d, \d+%\)", (tmp_path / "net" / "command_oracle.md").read_text())
     assert "net of the base's twin" in (tmp_path / "net" / "command_oracle.md").read_text()
     for bad in (["--rates", "1.1", "1.2"], ["--yaw-rates", "0.1", "0.4"], ["--gains", "0"], ["--force-cap", "0"],
                 ["--anchors-per-cycle", "0"], ["--hold-heading", "-0.1"]):
