@@ -141,10 +141,19 @@ def machine_description() -> str:
 
 
 def jax_description() -> str:
+    """JAX, MuJoCo-MJX and the devices: the rollouts are chaotic, so another mujoco-mjx gives other
+    episodes at the same seed (the command oracle's 73% / 86% net, committed in be1188e, came out
+    71% / 88% from be1188e itself on 2026-12-24 under mujoco-mjx 4.2.0), so a result names both."""
+    import importlib.metadata
+
     import jax
 
+    try:
+        mjx = f"mujoco-mjx {importlib.metadata.version('mujoco-mjx')}"
+    except importlib.metadata.PackageNotFoundError:  # run from a source tree without the package metadata
+        mjx = "mujoco-mjx (version unknown)"
     devs = jax.devices()
-    return f"jax {jax.__version__}, {len(devs)} x {devs[0].device_kind} ({jax.default_backend()})"
+    return f"jax {jax.__version__}, {mjx}, {len(devs)} x {devs[0].device_kind} ({jax.default_backend()})"
 
 
 def command_line() -> str:
