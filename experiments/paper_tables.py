@@ -141,9 +141,10 @@ def machine_description() -> str:
 
 
 def jax_description() -> str:
-    """JAX, MuJoCo-MJX and the devices: the rollouts are chaotic, so another mujoco-mjx gives other
-    episodes at the same seed (the command oracle's 73% / 86% net, committed in be1188e, came out
-    71% / 88% from be1188e itself on 2026-12-24 under mujoco-mjx 4.2.0), so a result names both."""
+    """JAX, MuJoCo-MJX and the devices: the rollouts are chaotic, so other installed packages can
+    give other episodes at the same seed (the command oracle's 73% / 86% net, committed in be1188e,
+    came out 71% / 88% from be1188e itself on 2026-12-24 under jax 0.10.2 and mujoco-mjx 4.2.0; the
+    earlier run's mujoco-mjx was not recorded), so a result names the two its physics runs on."""
     import importlib.metadata
 
     import jax
