@@ -26,8 +26,9 @@ Net of the unaided motion (evaluate_controller, follow_summary's `unaided`): the
 again with the force capped at 0 N (same key: the same start phases, intents and hand path, and the
 same first second, so the pair differs only by the force), and per intent the mean of along_command
 minus the twin's (`<intent>_net_along`) and `net_followed_rate`, the fraction of episodes whose net
-is > 0 (per intent `<intent>_net_followed`, to show which intents the misses are in). Why: a base that speeds up by itself after the first second (the two-anchor H200 base,
-+0.29 m/s with no force, experiments/results/command_oracle/mirror_yaw_anchors2_cap0001_mirror/)
+is > 0 (per intent `<intent>_net_followed`, to show which intents the misses are in). Why: a base
+that speeds up by itself after the first second (the two-anchor H200 base, +0.29 m/s with no
+force, experiments/results/command_oracle/mirror_yaw_anchors2_cap0001_mirror/)
 scores every push forward as followed and every pull back as not, whatever the force did. Each
 controller's own twin: for a deployable one (base, fine-tuned, residual reading the classifier or
 its decoder) the twin is the same robot with no hand. A diagnostic that reads the intent from the
