@@ -189,9 +189,10 @@ def follow_summary(per: dict, steps: int, unaided: dict | None = None) -> dict:
         out[f"{name}_force"] = float(per["force"][m].mean()) if m.any() else float("nan")
         out[f"{name}_episodes"] = int(m.sum())
         if unaided is not None:
-            out[f"{name}_net_along"] = float(net[m & both].mean()) if (m & both).any() else float("nan")
+            mine = net[m & both]  # this intent's episodes with feedback in both runs
+            out[f"{name}_net_along"] = float(mine.mean()) if len(mine) else float("nan")
             # which intent the misses are in: net_followed_rate over this intent's episodes
-            out[f"{name}_net_followed"] = float((net[m & both] > 0).mean()) if (m & both).any() else float("nan")
+            out[f"{name}_net_followed"] = float((mine > 0).mean()) if len(mine) else float("nan")
         if "intent_decoded" in per:
             out[f"{name}_decoded"] = decoded(m)
         out[f"{name}_falls"] = {c: int((m & (per["fall_cause"] == j)).sum()) for j, c in enumerate(FALL_CAUSES)}

@@ -24,9 +24,8 @@
 # tree at 54.6 MB, 66.5 MB in all was refused on 2026-12-21 and 65.6 MB went; on 2026-12-23 the
 # committed plots were re-encoded with 256-colour palettes (metrics.save_figure does so since),
 # 17.8 -> 7.3 MB, leaving the tracked tree at 46 MB. pip installs the slimmed wheels as they are.
-compgen -G '.whl/*.whl' > /dev/null || { echo "experiments/gpu/setup.sh: .whl/ holds no wheels; fill it as this file's first lines say"; exit 1; }
-# each wheel by name: a .whl/ refilled without one (trimesh was left out once) fails only at import,
-# after the device call has started
+# each wheel by name (an empty .whl/ stops at the first): a .whl/ refilled without one (trimesh was
+# left out once) would fail only at import, after the device call has started
 for w in mujoco-4 mujoco_core mujoco_mjx brax ml_collections jaxopt trimesh tensorboardx; do
   compgen -G ".whl/$w*.whl" > /dev/null || { echo "experiments/gpu/setup.sh: .whl/ has no $w wheel; fill it as this file's first lines say"; exit 1; }
 done
