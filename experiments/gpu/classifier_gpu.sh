@@ -13,8 +13,7 @@ set -u
 source experiments/gpu/setup.sh
 POLICY=${POLICY:-experiments/results/pretrain_gpu_h100_both_rsi/policy.msgpack}
 RUN=/tmp/classifier-gpu-s0
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > /tmp/device.txt
-python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >> /tmp/device.txt
+device_info > /tmp/device.txt
 timeout ${LIMIT:-540} python3 -m mjx_guidedog.train --stage classifier --preset gpu --init $POLICY --workdir $RUN ${SETS:-} \
   > /tmp/classifier.log 2>&1
 echo "classifier exit $? at ${SECONDS}s" >> /tmp/classifier.log

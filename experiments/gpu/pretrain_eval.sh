@@ -22,8 +22,7 @@ RES=/tmp/pretrain-eval-results && rm -rf $RES && mkdir -p $RES
 # less device time left than its limit) still returns what was done
 pack() { (cd $RES && tar czf $OUT/results.tgz.part * && mv $OUT/results.tgz.part $OUT/results.tgz); }
 left() { echo $(( LIMIT - SECONDS > 25 ? LIMIT - SECONDS - 20 : 5 )); }  # s for the next step: 15 s to be killed after a TERM, 5 s to pack
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $RES/device.txt
-python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >> $RES/device.txt
+device_info > $RES/device.txt
 timeout -k 15 $(left) python3 -m mjx_guidedog.train --stage pretrain --preset gpu --perturb $VARIANT --seed $SEED --workdir $RUN \
   --set train.checkpoint_buffer=false --set train.max_wall_s=$WALL ${SET:-} > $RES/train.log 2>&1
 echo "train exit $? at ${SECONDS}s" >> $RES/train.log

@@ -17,6 +17,7 @@
 # `--base <the unpacked pretrain/>` (experiments/follow_compare.py, experiments/follow_report.py).
 set -u
 [ -n "${SKIP_SETUP:-}" ] || source experiments/gpu/setup.sh
+source experiments/gpu/device_info.sh
 MODE=${MODE:-start}
 VARIANT=${VARIANT:-random}
 SEED=${SEED:-0}
@@ -28,8 +29,7 @@ if [ "$MODE" = start ]; then
     case $stage in finetune|residual) ;; *) echo "STAGES: '$stage' is not finetune or residual" >&2; exit 2 ;; esac
   done
   rm -rf $CHAIN && mkdir -p $CHAIN
-  nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > $CHAIN/device.txt 2>/dev/null || echo "no nvidia-smi" > $CHAIN/device.txt
-  python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >> $CHAIN/device.txt
+  device_info > $CHAIN/device.txt
   {
     echo "cd $PWD"
     echo "python3 -m mjx_guidedog.train --stage pretrain --preset $PRESET --perturb $VARIANT --seed $SEED --workdir $CHAIN/pretrain" \

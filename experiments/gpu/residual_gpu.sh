@@ -12,8 +12,7 @@ source experiments/gpu/setup.sh
 BASE=${BASE:-experiments/results/pretrain_gpu_h100_random_rsi/policy.msgpack}
 CLS=${CLS:-experiments/results/classifier_gpu_h100_2x_rollouts/classifier.msgpack}
 RUN=/tmp/residual-gpu-s0
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > /tmp/device.txt
-python3 -c "import jax; print('jax', jax.__version__, jax.devices())" >> /tmp/device.txt
+device_info > /tmp/device.txt
 # the tarball is re-packed every 60 s while the stage runs, so a call the device tool ends early
 # (a tool limit under LIMIT + setup, or too little device time left) still returns the newest files
 pack() { (cd /tmp && tar czf $OUT/residual_gpu.tgz.part residual.log device.txt \

@@ -3,8 +3,7 @@
 # Usage (device tool): bash experiments/gpu/run_bench.sh   (writes under $OUT)
 set -u
 source experiments/gpu/setup.sh
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee $OUT/device.txt
-python3 -c "import jax; print(jax.__version__, jax.devices())" | tee -a $OUT/device.txt
+device_info | tee $OUT/device.txt
 timeout ${BENCH_ENV_S:-260} python3 -m mjx_guidedog.bench env --sizes ${ENV_SIZES:-2048,8192,16384} --steps 10 --out $OUT/bench_env.md 2>&1 | grep -v warp
 timeout ${BENCH_REDQ_S:-100} python3 -m mjx_guidedog.bench redq --out $OUT/bench_redq.md 2>&1 | grep -v warp
 if [ -n "${PROBE_S:-}" ]; then
