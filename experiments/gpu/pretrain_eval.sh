@@ -7,7 +7,11 @@
 # env.episode.reference_yaw_rate; REFSPEED_ARGS passes more flags to reference_speed.py, e.g.
 # '--stride-share 1 --rates 0.6 0.8 1.0 1.2' for runs with env.episode.reference_stride_share). MIRROR_PROBE=1 adds experiments/mirror_probe.py on the policy.
 # What comes back: $OUT/policy.msgpack and $OUT/results.tgz (everything else: device.txt, logs,
-# config, metrics, evals, probes). The device tool returns at most 8 files, so one tarball; it is
+# config, metrics, evals, probes). EVAL_ONLY=1 skips the training and evaluates (and probes) the
+# run this VARIANT / SEED left on the warm machine: for a WALL that leaves no time for them in
+# its own call (WALL=520 LIMIT=595: the train CLI's ~40 s of start and final evaluation make
+# that ~9.3 minutes in all, inside the walking target's 10).
+# The device tool returns at most 8 files, so one tarball; it is
 # packed even when a step runs out of time: every step after the training gets what is left of
 # LIMIT (s, default 570, inside the tool's 600 s per call), the probes last.
 set -u
@@ -23,9 +27,13 @@ RES=/tmp/pretrain-eval-results && rm -rf $RES && mkdir -p $RES
 pack() { (cd $RES && tar czf $OUT/results.tgz.part * && mv $OUT/results.tgz.part $OUT/results.tgz); }
 left() { echo $(( LIMIT - SECONDS > 25 ? LIMIT - SECONDS - 20 : 5 )); }  # s for the next step: 15 s to be killed after a TERM, 5 s to pack
 device_info > $RES/device.txt
-timeout -k 15 $(left) python3 -m mjx_guidedog.train --stage pretrain --preset gpu --perturb $VARIANT --seed $SEED --workdir $RUN \
-  --set train.checkpoint_buffer=false --set train.max_wall_s=$WALL ${SET:-} > $RES/train.log 2>&1
-echo "train exit $? at ${SECONDS}s" >> $RES/train.log
+if [ -z "${EVAL_ONLY:-}" ]; then
+  timeout -k 15 $(left) python3 -m mjx_guidedog.train --stage pretrain --preset gpu --perturb $VARIANT --seed $SEED --workdir $RUN \
+    --set train.checkpoint_buffer=false --set train.max_wall_s=$WALL ${SET:-} > $RES/train.log 2>&1
+  echo "train exit $? at ${SECONDS}s" >> $RES/train.log
+elif [ ! -f $RUN/policy.msgpack ]; then
+  echo "EVAL_ONLY: $RUN has no policy.msgpack (a warm machine's finished run is needed)"; exit 2
+fi
 for f in config.json metrics.jsonl final_eval.json random_policy_eval.json learning_curve.png; do
   cp $RUN/$f $RES/ 2>/dev/null
 done
