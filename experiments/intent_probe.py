@@ -1,7 +1,7 @@
 """Can the residual tell WHICH feedback the person gives from what it observes?
 
-    python experiments/intent_probe.py [--policy PATH] [--arm-tau S] [--episodes 300] [--steps 165]
-        [--window 16] [--probe-steps 3000] [--seed 0] [--out-dir DIR] [--tiny]
+    python experiments/intent_probe.py [--policy PATH] [--arm-tau S] [--force LO HI] [--episodes 300]
+        [--steps 165] [--window 16] [--probe-steps 3000] [--seed 0] [--out-dir DIR] [--tiny]
 
 The residual stage gates its correction and its reference command by the classifier's P(human),
 which says THAT a person pushes or pulls, not which way. Which way must come from the residual's
@@ -28,6 +28,9 @@ For each, an MLP probe (one hidden layer of 128, class-balanced cross-entropy, A
 accuracy against the time since the feedback began. A probe that cannot decode the intent from an
 input bounds what a residual reading only that input can learn to command. --arm-tau S sets the
 person's arm filter (perturb.feedback_arm_tau_s; default the residual preset's; 0 = unfiltered).
+--force LO HI sets the person's force range (perturb.feedback_force_n, N; default the residual
+preset's 10-30 N): the residual runs that walk with the feedback use 3 3, and what a decoder can
+read from the sensors at 3 N is what bounds it there.
 
 Outputs in OUT_DIR: intent_probe.md (command, machine, device, wall time, tables), intent_probe.png
 (accuracy vs time since onset per input), intent_probe.json. --tiny (CI, CPU): 8 episodes x 60 steps,
@@ -68,6 +71,8 @@ def parse_args(argv=None):
     p.add_argument("--probe-steps", type=int, default=None, help="Adam steps of each probe")
     p.add_argument("--arm-tau", type=float, default=None,
                    help="perturb.feedback_arm_tau_s (s; default: the residual preset's; 0 = unfiltered)")
+    p.add_argument("--force", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="perturb.feedback_force_n (N; default: the residual preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
@@ -78,6 +83,8 @@ def parse_args(argv=None):
         p.error("--window must be in [1, 64] and --probe-steps >= 1")
     if a.arm_tau is not None and a.arm_tau < 0:
         p.error("--arm-tau must be >= 0 s")
+    if a.force is not None and not 0 < a.force[0] <= a.force[1]:
+        p.error(f"--force: {a.force[0]:g} {a.force[1]:g} is not a range 0 < LO <= HI (N)")
     if not a.policy.is_file():
         p.error(f"--policy: {a.policy} does not exist")
     return a
@@ -234,6 +241,8 @@ def main(argv=None) -> int:
     cfg = residual_env(dr=False)
     if a.arm_tau is not None:
         cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_arm_tau_s=a.arm_tau))
+    if a.force is not None:
+        cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=tuple(a.force)))
     env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)
     k_roll, k_split, k_probe = jax.random.split(jax.random.PRNGKey(a.seed), 3)
     print(f"rolling out {a.episodes} feedback episodes x {a.steps} steps (one compile)", flush=True)
@@ -261,8 +270,8 @@ def main(argv=None) -> int:
     lines = ["# Which feedback is it? What the residual's candidate inputs say about the intent", "",
              *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}` alone (deterministic) through {a.episodes} follow-evaluation episodes "
-             f"of {a.steps} control steps (1 s walking, then up to 4 s of one reactive feedback intent; the residual "
-             f"preset's forces, the person's arm filter {cfg.perturb.feedback_arm_tau_s:g} s (0 = unfiltered), DR off, seed {a.seed}). Samples: every step of a standing episode, labelled by the intent while it "
+             f"of {a.steps} control steps (1 s walking, then up to 4 s of one reactive feedback intent; forces "
+             f"{cfg.perturb.feedback_force_n[0]:g}-{cfg.perturb.feedback_force_n[1]:g} N, the person's arm filter {cfg.perturb.feedback_arm_tau_s:g} s (0 = unfiltered), DR off, seed {a.seed}). Samples: every step of a standing episode, labelled by the intent while it "
              f"acts, else none (from step {SKIP_STEPS} on: before the onset and after the feedback ends); "
              + ", ".join(f"{c} {n}" for c, n in zip(CLASSES, counts)) + f". Sensor window: {a.window} steps. "
              f"MLP probe (128 hidden, class-balanced, {a.probe_steps} Adam steps) on 75% of the episodes, scored on "
@@ -281,7 +290,8 @@ def main(argv=None) -> int:
     (a.out_dir / "intent_probe.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
          "policy": pt.repo_path(a.policy), "episodes": a.episodes, "steps": a.steps, "window": a.window,
-         "probe_steps": a.probe_steps, "seed": a.seed, "arm_tau_s": cfg.perturb.feedback_arm_tau_s, "classes": list(CLASSES), "class_counts": counts.tolist(),
+         "probe_steps": a.probe_steps, "seed": a.seed, "arm_tau_s": cfg.perturb.feedback_arm_tau_s,
+         "force_n": list(cfg.perturb.feedback_force_n), "classes": list(CLASSES), "class_counts": counts.tolist(),
          "results": follow_eval.finite(results)}, indent=2))
     print(f"wrote {a.out_dir / 'intent_probe.md'} ({wall:.0f} s)")
     return 0

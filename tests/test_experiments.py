@@ -620,22 +620,24 @@ def test_correction_probe_mirror():
 
 def test_intent_probe_tiny(tmp_path):
     """One row per candidate input; "none" samples are exactly steps 10-29 of every episode (no
-    episode falls before the onset in the tiny run); bad flags are refused before anything is
-    written."""
+    episode falls before the onset in the tiny run); --force reaches the env; bad flags are
+    refused before anything is written."""
     out = tmp_path / "ip"
-    r = _script("intent_probe.py", "--tiny", "--out-dir", out)
+    r = _script("intent_probe.py", "--tiny", "--force", "3", "3", "--out-dir", out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((out / "intent_probe.json").read_text())
     assert res["class_counts"][0] == res["episodes"] * 20 and sum(res["class_counts"][1:]) > 0
+    assert res["force_n"] == [3.0, 3.0]
     assert set(res["results"]) == {"residual input", "observation", "obs + gyro", "sensor window", "window + gyro",
                                    "handle force", "residual + force"}
     dims = {k: v["dim"] for k, v in res["results"].items()}
     assert dims["obs + gyro"] == dims["observation"] + 3 and dims["window + gyro"] == dims["sensor window"] + 3 * 16
     md = (out / "intent_probe.md").read_text()
     assert dims["handle force"] == 2 and dims["residual + force"] == dims["residual input"] + 2
-    assert "Command: `python experiments/intent_probe.py --tiny" in md and len(_rows(md)) == 8
+    assert "Command: `python experiments/intent_probe.py --tiny" in md and len(_rows(md)) == 8 and "forces 3-3 N" in md
     assert _png_ok(out / "intent_probe.png")
-    for bad in (["--episodes", "3"], ["--window", "0"], ["--policy", str(tmp_path / "none.msgpack")]):
+    for bad in (["--episodes", "3"], ["--window", "0"], ["--policy", str(tmp_path / "none.msgpack")],
+                ["--force", "5", "2"]):
         r = _script("intent_probe.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
