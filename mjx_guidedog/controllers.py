@@ -13,6 +13,8 @@ Three kinds (PAPER Fig. 5 and the fine-tuning variants), and an oracle:
     IntentCommandController  a policy + the reference command the feedback intent asks for, read
                          from the env's privileged perturbation state (env.episode.reference_command):
                          what commanding the base's reference alone could do for following
+    DecoderCommandController a policy + the command an intent decoder's probabilities of the recent
+                         sensors ask for: the same, deployable (no privileged state)
 Everything is jittable; the classifier is optional for PolicyController.
 """
 
@@ -240,3 +242,30 @@ class IntentCommandController(PolicyController):
 
     def act(self, carry, state, key):
         return jnp.concatenate([super().act(carry, state, key), self.command(state)], -1)
+
+
+class DecoderCommandController(PolicyController):
+    """Deployable: the policy's action plus gain x intent_command of an intent decoder's
+    probabilities of the last K control steps of the sensor features (its own ring in the
+    carry, as ResidualController keeps one). The decoder's "none" asks for no command, so away
+    from the person the base walks its clip; no learned correction of the joints. What an
+    intent decoder alone is worth, beside IntentCommandController's true intent."""
+
+    def __init__(self, env, policy, intent_params, window: int, features, gain: float = 1.0):
+        super().__init__(env, policy)
+        self.intent_params, self.window, self.features = intent_params, int(window), tuple(features)
+        self.gain = gain
+
+    def init(self, num_envs):
+        return jnp.zeros((num_envs, self.window, clf.features_width(self.features)))
+
+    def intent_probs(self, carry, state):
+        """(E, 5) the decoder's probabilities of the carried window (what follow_eval scores)."""
+        return intent_lib.probs(self.intent_params, carry)
+
+    def act(self, carry, state, key):
+        cmd = intent_command(self.intent_probs(carry, state), self.gain)
+        return jnp.concatenate([super().act(carry, state, key), cmd], -1)
+
+    def observe(self, carry, state):
+        return push_window(carry, clf.step_features(self.env, state, self.features), state.done), state

@@ -389,6 +389,47 @@ def test_intent_decoder_learns_which_way_from_a_window():
     assert intent_lib.CLASSES[1 + perturbations.TWIST_RIGHT] == "twist_right"
 
 
+def test_intent_decoder_file_and_command_controller(tmp_path):
+    """save_decoder / load_decoder round-trip the decoder; a corrupt file or one whose meta does
+    not fit its parameters is refused naming the file; DecoderCommandController adds the command
+    its decoder's probabilities ask for (gain x intent_command) to the policy's action."""
+    from mjx_guidedog.agents import intent as intent_lib
+    from mjx_guidedog.controllers import DecoderCommandController
+    from mjx_guidedog.errors import GuidedogInputError
+
+    K, feats = 4, ("torque", "joint_vel", "imu")
+    F = 28
+    params = intent_lib.init_params(jax.random.PRNGKey(0), K, F, 8, np.zeros(F), np.ones(F))
+    head = params["mlp"]["params"]["dense_1"]
+    head["kernel"] = jnp.zeros_like(head["kernel"])
+    head["bias"] = jnp.array([0.0, 0.0, 0.0, 30.0, 0.0])  # always twist left
+    path = tmp_path / "decoder.msgpack"
+    intent_lib.save_decoder(path, params, {"window": K, "features": list(feats)})
+    loaded, meta = intent_lib.load_decoder(path)
+    assert meta["window"] == K and meta["features"] == list(feats) and meta["hidden"] == 8
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(loaded)):
+        np.testing.assert_array_equal(a, b)
+    bad = tmp_path / "junk.msgpack"
+    bad.write_bytes(b"not msgpack")
+    with pytest.raises(GuidedogInputError, match="junk.msgpack: not an intent decoder file"):
+        intent_lib.load_decoder(bad)
+    intent_lib.save_decoder(tmp_path / "wrong.msgpack", params, {"window": K + 1, "features": list(feats)})
+    with pytest.raises(GuidedogInputError, match="does not match its meta"):
+        intent_lib.load_decoder(tmp_path / "wrong.msgpack")
+    with pytest.raises(GuidedogInputError, match="not found"):
+        intent_lib.load_decoder(tmp_path / "none.msgpack")
+
+    pol = SimpleNamespace(obs_dim=3, act=lambda obs: jnp.full(obs.shape[:-1] + (12,), 0.25))
+    ctrl = DecoderCommandController(None, pol, loaded, K, feats, gain=0.5)
+    carry = ctrl.init(2)
+    assert carry.shape == (2, K, F)
+    state = SimpleNamespace(obs=jnp.zeros((2, 5)))
+    a = ctrl.act(carry, state, jax.random.PRNGKey(1))
+    np.testing.assert_allclose(a[:, :12], 0.25)
+    np.testing.assert_allclose(a[:, 12:], [[0.0, 0.5], [0.0, 0.5]], atol=1e-6)  # twist left: +yaw, x0.5
+    np.testing.assert_allclose(ctrl.intent_probs(carry, state)[:, 3], 1.0, atol=1e-6)
+
+
 def test_follow_evaluation_measures_force_and_direction(base_policy):
     from mjx_guidedog import follow_eval, policy
     from mjx_guidedog.controllers import PolicyController

@@ -384,16 +384,35 @@ def binary_metrics(pred: np.ndarray, labels: np.ndarray) -> dict:
 
 
 # --------------------------------------------------------------------------------- export file
-def save_classifier(path: str | Path, params, meta: dict) -> None:
-    """Parameters + a JSON meta (window, features, hidden, ...) in one msgpack, written atomically."""
+def write_export(path: str | Path, params, meta: dict) -> None:
+    """Parameters + a JSON meta in one msgpack, written atomically (a half-written file never
+    replaces a good one): the classifier's and the intent decoder's file format."""
     path = Path(path)
-    meta = {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "hidden": hidden_size(params),
-            "feature_dim": feature_dim(params), **meta}
     blob = flax.serialization.msgpack_serialize({
         "params": jax.tree_util.tree_map(np.asarray, params), "meta": json.dumps(meta, sort_keys=True)})
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(blob)
     tmp.replace(path)
+
+
+def read_export(path: Path, fmt: str, version: int, what: str) -> tuple[dict, dict]:
+    """(params as numpy, meta) of write_export's file whose meta names `fmt` / `version`; a
+    corrupt, foreign or other-version file is a GuidedogInputError naming it (`what` it is not)."""
+    try:
+        d = flax.serialization.msgpack_restore(path.read_bytes())
+        params, meta = d["params"], json.loads(d["meta"])
+    except Exception as e:  # msgpack / key / JSON errors: a corrupt or foreign file
+        raise GuidedogInputError(path, f"not {what} file ({type(e).__name__}: {e})") from None
+    if meta.get("format") != fmt or meta.get("version") != version:
+        raise GuidedogInputError(path, f"format {meta.get('format')!r} version {meta.get('version')!r}, "
+                                 f"expected {fmt!r} version {version}")
+    return params, meta
+
+
+def save_classifier(path: str | Path, params, meta: dict) -> None:
+    """Parameters + a JSON meta (window, features, hidden, ...) in one msgpack, written atomically."""
+    write_export(path, params, {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "hidden": hidden_size(params),
+                                "feature_dim": feature_dim(params), **meta})
 
 
 def load_classifier(path: str | Path) -> tuple[dict, dict]:
@@ -403,14 +422,7 @@ def load_classifier(path: str | Path) -> tuple[dict, dict]:
         path = path / "classifier.msgpack"
     if not path.is_file():
         raise GuidedogInputError(path, "classifier file not found")
-    try:
-        d = flax.serialization.msgpack_restore(path.read_bytes())
-        params, meta = d["params"], json.loads(d["meta"])
-    except Exception as e:  # msgpack / key / JSON errors: a corrupt or foreign file
-        raise GuidedogInputError(path, f"not a classifier file ({type(e).__name__}: {e})") from None
-    if meta.get("format") != EXPORT_FORMAT or meta.get("version") != EXPORT_VERSION:
-        raise GuidedogInputError(path, f"format {meta.get('format')!r} version {meta.get('version')!r}, "
-                                 f"expected {EXPORT_FORMAT!r} version {EXPORT_VERSION}")
+    params, meta = read_export(path, EXPORT_FORMAT, EXPORT_VERSION, "a classifier")
     try:
         h, f = hidden_size(params), feature_dim(params)
         ok = params["lstm"]["ii"]["kernel"].shape == (f, h) and params["norm"]["std"].shape == (f,)

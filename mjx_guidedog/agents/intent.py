@@ -20,10 +20,13 @@ robot needs only its sensors. Random pushes are class "none" (the classifier's l
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import optax
 
+from ..errors import GuidedogInputError
 from . import classifier as clf
 from . import networks as nets
 
@@ -77,3 +80,34 @@ def loss_fn(params, x, y, w, wsum):
     hit = (jnp.argmax(lg, -1) == y).astype(jnp.float32)
     fb = w * (y > 0)
     return jnp.sum(w * ce) / wsum, (jnp.sum(w * hit) / wsum, jnp.sum(fb * hit), jnp.sum(fb))
+
+
+EXPORT_FORMAT = "mjx_guidedog.intent_decoder"
+EXPORT_VERSION = 1
+
+
+def save_decoder(path: str | Path, params, meta: dict) -> None:
+    """A decoder trained on its own (experiments/intent_decoder.py): parameters + a JSON meta
+    (window: K control steps, features: the classifier feature groups of each step, ...) in one
+    msgpack, written atomically (a half-written file never replaces a good one)."""
+    clf.write_export(path, params, {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "hidden": hidden_size(params), **meta})
+
+
+def load_decoder(path: str | Path) -> tuple[dict, dict]:
+    """(params, meta) from save_decoder's file; a missing, foreign or inconsistent file is a
+    GuidedogInputError naming it (meta window x feature width must match the MLP's input)."""
+    path = Path(path)
+    if not path.is_file():
+        raise GuidedogInputError(path, "intent decoder file not found")
+    params, meta = clf.read_export(path, EXPORT_FORMAT, EXPORT_VERSION, "an intent decoder")
+    try:
+        f = clf.features_width(tuple(meta["features"]))
+        k, h = int(meta["window"]), hidden_size(params)
+        mlp = params["mlp"]["params"]
+        ok = (params["norm"]["mean"].shape == (f,) and params["norm"]["std"].shape == (f,)
+              and mlp["dense_0"]["kernel"].shape == (k * f, h) and mlp["dense_1"]["kernel"].shape == (h, NUM_CLASSES))
+    except (KeyError, TypeError, AttributeError, IndexError, ValueError):
+        ok = False
+    if not ok:
+        raise GuidedogInputError(path, "parameter tree does not match its meta (window x features -> MLP -> 5 intents)")
+    return jax.tree_util.tree_map(jnp.asarray, params), meta
