@@ -2,7 +2,7 @@
 
     python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
         [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--hold-heading RAD] [--stride-share S]
-        [--mirror] [--net]
+        [--mirror] [--net] [--decoder PATH] [--push STEPS]
         [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
 
 The residual stage can command the base's reference (env.episode.reference_command: the clip's
@@ -14,6 +14,14 @@ deterministic policy, the residual preset's feedback forces) of
   oracle    the policy with the command the intent asks for while the force acts, scaled by
             each `--gains` value (controllers.IntentCommandController: pull back -> the slowest
             rate, push forward -> the fastest, twist -> the largest yaw rate that way)
+  decoder   (--decoder PATH) the policy with the command an intent decoder's probabilities of the
+            recent sensors ask for, x each gain (controllers.DecoderCommandController; a decoder
+            from experiments/intent_decoder.py): the same command, deployable
+`--push STEPS` also runs the base and each decoder row through random-push episodes of STEPS
+control steps with no person (pushes as in training, DR off; follow_eval's push evaluation): the
+imitation return and falls, and the decoder's return against the base's. Why: a decoder that
+reads a push as a person's pull commands a turn or a change of speed nobody asked for; the
+issue's target keeps >= 90% of the pre-trained policy's return there.
 `--force-cap N` caps the hand's force at N newtons (perturb.feedback_force_n = [N, N]; default:
 the residual preset's 30 N), as the residual runs with a lower cap do. `--anchors-per-cycle 2`
 re-anchors the reference twice per cycle (episode.anchors_per_cycle); unset, the base's own.
@@ -57,33 +65,32 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import paper_tables as pt  # noqa: E402
 
+from mjx_guidedog.errors import cli_main  # noqa: E402
+
 WALKING = pt.WALKING
 FULL = {"gains": [0.5, 1.0], "episodes": 100, "steps": 165, "out_dir": pt.HERE / "results" / "command_oracle"}
 TINY = {"gains": [1.0], "episodes": 4, "steps": 60, "out_dir": Path("runs") / "command_oracle_tiny"}
 INTENTS = ("pull_back", "push_forward", "twist_left", "twist_right")
 
 
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+def add_command_args(p) -> None:
+    """The flags that set up the commanded follow episodes (also experiments/intent_decoder.py's)."""
     p.add_argument("--tiny", action="store_true", help="CPU-sized CI version")
     p.add_argument("--policy", type=Path, default=WALKING, help="policy.msgpack (default: the walking H100 policy)")
     p.add_argument("--rates", type=float, nargs=2, default=[0.6, 1.2], metavar=("SLOWEST", "FASTEST"),
                    help="the command's clip-rate range (must hold 1)")
     p.add_argument("--yaw-rates", type=float, nargs=2, default=[-0.4, 0.4], metavar=("RIGHT", "LEFT"),
                    help="the command's yaw-rate range (rad/s, must hold 0)")
-    p.add_argument("--gains", type=float, nargs="+", default=None, help="oracle command scales in (0, 1]")
     p.add_argument("--force-cap", type=float, default=None,
                    help="the hand's force cap (N; default: the residual preset's feedback_force_n)")
     pt.add_anchoring_args(p)
-    p.add_argument("--mirror", action="store_true", help="also the base's mirror image, alone and with the oracle")
-    p.add_argument("--net", action="store_true", help="also every row's motion net of the base's force-free twin")
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
-    a = p.parse_args(argv)
-    pt.fill_unset(a, TINY if a.tiny else FULL)
+
+
+def check_command_args(p, a) -> None:
     pt.check_anchoring_args(p, a)
     if a.force_cap is not None and not a.force_cap > 0:
         p.error("--force-cap must be > 0 (N)")
@@ -93,11 +100,46 @@ def parse_args(argv=None):
         p.error("--rates must be SLOWEST FASTEST with 0 < SLOWEST <= 1 <= FASTEST")
     if not a.yaw_rates[0] <= 0.0 <= a.yaw_rates[1]:
         p.error("--yaw-rates must be RIGHT LEFT with RIGHT <= 0 <= LEFT")
-    if not a.gains or min(a.gains) <= 0 or max(a.gains) > 1:
-        p.error("--gains must be one or more values in (0, 1]")
     if not a.policy.is_file():
         p.error(f"--policy: {a.policy} does not exist")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    add_command_args(p)
+    p.add_argument("--gains", type=float, nargs="+", default=None, help="oracle command scales in (0, 1]")
+    p.add_argument("--decoder", type=Path, default=None,
+                   help="an intent decoder (experiments/intent_decoder.py): also its commands, x each gain")
+    p.add_argument("--mirror", action="store_true", help="also the base's mirror image, alone and with the oracle")
+    p.add_argument("--net", action="store_true", help="also every row's motion net of the base's force-free twin")
+    p.add_argument("--push", type=int, default=0, metavar="STEPS",
+                   help="also random-push episodes of STEPS control steps for the base and the decoder rows (0 = none)")
+    a = p.parse_args(argv)
+    pt.fill_unset(a, TINY if a.tiny else FULL)
+    check_command_args(p, a)
+    if not a.gains or min(a.gains) <= 0 or max(a.gains) > 1:
+        p.error("--gains must be one or more values in (0, 1]")
+    if a.push and a.push < 40:
+        p.error("--push must be 0 (none) or >= 40 control steps")
+    if a.decoder is not None and not a.decoder.is_file():
+        p.error(f"--decoder: {a.decoder} does not exist")
     return a
+
+
+def command_env_config(a, pol):
+    """(the follow evaluation's EnvConfig before follow_env_config, the force cap in N) for the
+    flags of add_command_args, the anchoring ones filled from the policy's own where unset."""
+    from mjx_guidedog.stages.residual import residual_env
+
+    pt.own_episode_settings(a, pol, pt.ANCHORING_FLAGS)  # as the base was trained
+    cfg = residual_env(dr=False)
+    if a.force_cap is not None:
+        cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(a.force_cap,) * 2))
+    cfg = dataclasses.replace(cfg, episode=dataclasses.replace(
+        cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates),
+        **pt.anchoring_settings(a)))
+    return cfg, cfg.perturb.feedback_force_n[1]
 
 
 def _num(x, fmt: str) -> str:
@@ -135,6 +177,7 @@ def plot(results: dict, png: Path) -> None:
     save_figure(fig, png)
 
 
+@cli_main
 def main(argv=None) -> int:
     t0 = time.time()
     a = parse_args(argv)
@@ -143,11 +186,11 @@ def main(argv=None) -> int:
 
     from correction_probe import MirrorImage
     from mjx_guidedog import follow_eval, policy as policy_lib
-    from mjx_guidedog.controllers import IntentCommandController, PolicyController
+    from mjx_guidedog.agents import intent as intent_lib
+    from mjx_guidedog.controllers import DecoderCommandController, IntentCommandController, PolicyController
     from mjx_guidedog.env import GuideDogEnv
     from mjx_guidedog.mirror import mirrored_act
     from mjx_guidedog.progress import Progress
-    from mjx_guidedog.stages.residual import residual_env
 
     class MirrorImageOracle(IntentCommandController):
         """The oracle's commands on top of the base's mirror image instead of the base."""
@@ -157,19 +200,16 @@ def main(argv=None) -> int:
 
     machine, device = pt.machine_description(), pt.jax_description()
     pol = policy_lib.load(a.policy)
-    pt.own_episode_settings(a, pol, pt.ANCHORING_FLAGS)  # as the base was trained
-    cfg = residual_env(dr=False)
-    if a.force_cap is not None:
-        cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(a.force_cap,) * 2))
-    cap = cfg.perturb.feedback_force_n[1]
-    cfg = dataclasses.replace(cfg, episode=dataclasses.replace(
-        cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates),
-        **pt.anchoring_settings(a)))
+    dec = intent_lib.load_decoder(a.decoder) if a.decoder is not None else None
+    cfg, cap = command_env_config(a, pol)
     if a.mirror:  # start phases whose mirror images (half a cycle on) are drawn as often
         cfg = pt.whole_cycle_starts(cfg)
     env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)
     ctrls = {"base": PolicyController(env, pol)}
     ctrls.update({f"oracle x{g:g}": IntentCommandController(env, pol, g) for g in a.gains})
+    if dec is not None:  # deployable: the decoder's command instead of the true intent's
+        ctrls.update({f"decoder x{g:g}": DecoderCommandController(env, pol, dec[0], dec[1]["window"], dec[1]["features"], g)
+                      for g in a.gains})
     if a.mirror:
         ctrls["mirror image"] = MirrorImage(env, pol)
         ctrls.update({f"mirror image oracle x{g:g}": MirrorImageOracle(env, pol, g) for g in a.gains})
@@ -185,6 +225,22 @@ def main(argv=None) -> int:
         results[label] = follow_eval.finite(follow_eval.follow_summary(per, a.steps, unaided=twin))
         bar.update(1, controller=label)
     bar.close()
+    pushes = {}
+    if a.push:  # the same push episodes (key) for the base and every decoder row
+        from mjx_guidedog.evaluation import eval_env_config
+
+        p_env = GuideDogEnv(eval_env_config(cfg, a.push, "random", dr=False), num_envs=a.episodes)
+        p_ctrls = {"base": PolicyController(p_env, pol)}
+        if dec is not None:
+            p_ctrls.update({f"decoder x{g:g}": DecoderCommandController(p_env, pol, dec[0], dec[1]["window"], dec[1]["features"], g)
+                            for g in a.gains})
+        bar = Progress(len(p_ctrls), unit="controllers", desc="random pushes")
+        for label, ctrl in p_ctrls.items():
+            per = jax.device_get(follow_eval.make_follow_eval(p_env, ctrl, a.episodes, a.push)(jax.random.PRNGKey(a.seed + 1)))
+            pushes[label] = follow_eval.finite({**follow_eval.summarize({"episode_return": per["episode_return"]}),
+                                                "fell_rate": float((per["episode_length"] < a.push).mean())})
+            bar.update(1, controller=label)
+        bar.close()
     wall = time.time() - t0
     a.out_dir.mkdir(parents=True, exist_ok=True)
     plot(results, a.out_dir / "command_oracle.png")
@@ -213,15 +269,27 @@ def main(argv=None) -> int:
               "of heading change the way it pulls (> 0 = followed)"
               + ("; in brackets net of the base alone in the force-free twin of the same episodes (--net), and the "
                  "intent's episodes that moved the commanded way net" if a.net else "")
-              + ".", "",
-              "![command oracle](command_oracle.png)", ""]
+              + ".", ""]
+    if pushes:
+        ret = lambda s: s["episode_return"]["mean"]
+        lines += [f"Random pushes, no person ({a.episodes} episodes of {a.push} steps, DR off, the same for every row):", "",
+                  "| controller | return (mean +- 95% CI) | x the base's | ended early |", "|---|---:|---:|---:|"]
+        lines += [f"| {label} | {ret(s):.1f} +- {s['episode_return']['ci95']:.1f} | {ret(s) / ret(pushes['base']):.1%} | "
+                  f"{s['fell_rate']:.2f} |" for label, s in pushes.items()]
+        lines += [""]
+    named = [f"{label} {s['intent_decoded']:.0%}" for label, s in results.items() if "intent_decoded" in s]
+    if named:
+        lines += [f"Feedback steps in which the decoder's most probable class is the acting intent: {', '.join(named)} "
+                  f"(decoder `{pt.repo_path(a.decoder)}`).", ""]
+    lines += ["![command oracle](command_oracle.png)", ""]
     (a.out_dir / "command_oracle.md").write_text("\n".join(lines))
     (a.out_dir / "command_oracle.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
          "policy": pt.repo_path(a.policy), "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rates": a.rates,
          "yaw_rates": a.yaw_rates, "gains": a.gains, "force_cap_n": cap, "anchors_per_cycle": a.anchors_per_cycle,
          "hold_heading_max_rad": a.hold_heading_max_rad, "reference_stride_share": a.reference_stride_share,
-         "net_of_base_twin": a.net, "results": results}, indent=2))
+         "net_of_base_twin": a.net, "decoder": pt.repo_path(a.decoder) if a.decoder else None, "push_steps": a.push, "results": results,
+         "random_push": pushes}, indent=2))
     print(f"wrote {a.out_dir / 'command_oracle.md'} ({wall:.0f} s)")
     return 0
 

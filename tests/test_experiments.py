@@ -505,6 +505,45 @@ def test_command_oracle_tiny(tmp_path):
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
 
+def test_intent_decoder_tiny(tmp_path):
+    """The off-line decoder trains, is saved in a file load_decoder accepts, and command_oracle.py
+    --decoder evaluates its command on the same episodes as the others (a row with the share of
+    feedback steps it names); bad flags and a bad decoder file are refused before anything is
+    written."""
+    from mjx_guidedog.agents import intent as intent_lib
+
+    out = tmp_path / "id"
+    r = _script("intent_decoder.py", "--tiny", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    _, meta = intent_lib.load_decoder(out / "decoder.msgpack")
+    assert meta["window"] == 16 and meta["features"] == ["torque", "joint_vel", "imu"]
+    res = json.loads((out / "intent_decoder.json").read_text())
+    assert set(res["results"]) == {"all", "policy alone", "true intent's command"}
+    assert sum(r["samples"] for k, r in res["results"].items() if k != "all") == res["results"]["all"]["samples"] > 0
+    assert len(res["curve"]) == 20 and res["train_steps"] == 40  # 50 rounded down to 20 chunks of 2
+    md = (out / "intent_decoder.md").read_text()
+    assert "Command: `python experiments/intent_decoder.py --tiny" in md and _png_ok(out / "intent_decoder.png")
+    co = tmp_path / "co"
+    r = _script("command_oracle.py", "--tiny", "--decoder", out / "decoder.msgpack", "--push", 40, "--out-dir", co)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    push = json.loads((co / "command_oracle.json").read_text())["random_push"]
+    assert set(push) == {"base", "decoder x1"} and all(0.0 <= s["fell_rate"] <= 1.0 for s in push.values())
+    assert "Random pushes, no person (4 episodes of 40 steps" in (co / "command_oracle.md").read_text()
+    rows = json.loads((co / "command_oracle.json").read_text())["results"]
+    assert set(rows) == {"base", "oracle x1", "decoder x1"}
+    assert 0.0 <= rows["decoder x1"]["intent_decoded"] <= 1.0 and "intent_decoded" not in rows["oracle x1"]
+    assert "decoder's most probable class is the acting intent: decoder x1" in (co / "command_oracle.md").read_text()
+    for bad in (["--oracle-share", "2"], ["--episodes", "3"], ["--window", "0"]):
+        r = _script("intent_decoder.py", "--tiny", "--out-dir", tmp_path / "x", *bad)
+        assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
+    junk = tmp_path / "junk.msgpack"
+    junk.write_bytes(b"junk")
+    for bad, msg in ((["--decoder", tmp_path / "none.msgpack"], "--decoder"), (["--decoder", junk], "not an intent decoder file"),
+                     (["--push", 10], "--push")):
+        r = _script("command_oracle.py", "--tiny", *bad, "--out-dir", tmp_path / "x")
+        assert r.returncode == 2 and msg in r.stderr and not (tmp_path / "x").exists()
+
+
 def test_correction_probe_tiny(tmp_path):
     """The constant correction acts only through its intent's row: on the same final episodes an
     intent whose searched delta is still zero moves exactly as the base does, one whose delta moved
