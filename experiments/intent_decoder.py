@@ -15,10 +15,11 @@ hidden ReLU layer; 5 classes) on its own:
 
   episodes  the follow evaluation's (mjx_guidedog/follow_eval.py: 1 s walking, then 4 s of one
             reactive feedback intent, DR off) with the command ranges and force cap given, as
-            command_oracle.py builds them, started at phases over the clip's whole cycle. A share `--oracle-share` of them is walked with the
-            true intent's command (controllers.IntentCommandController), the rest by the policy
-            alone, so the windows show both a robot that follows and one that does not yet: the
-            decoder deployed sees the first while its command acts and the second before.
+            command_oracle.py builds them, started at phases over the clip's whole cycle. A
+            share `--oracle-share` of them is walked with the true intent's command
+            (controllers.IntentCommandController), the rest by the policy alone, so the windows
+            show both a robot that follows and one that does not yet: the decoder deployed sees
+            the first while its command acts and the second before.
   labels    none (no feedback force acting) or the acting intent, at the window's last step
   loss      softmax cross-entropy weighted so that every class counts alike (as the probe's), Adam,
             minibatches of `--batch` windows; the normalisation is the training windows' mean and
@@ -123,6 +124,7 @@ def train(x_tr, y_tr, x_te, y_te, a, key):
     import optax
 
     from mjx_guidedog.agents import intent as intent_lib
+    from mjx_guidedog.progress import Progress
 
     flat = x_tr.reshape(-1, x_tr.shape[-1])
     params = intent_lib.init_params(key, a.window, x_tr.shape[-1], a.hidden, flat.mean(0), flat.std(0))
@@ -151,7 +153,6 @@ def train(x_tr, y_tr, x_te, y_te, a, key):
 
     predict = jax.jit(lambda p, x: jnp.argmax(intent_lib.logits(p, x), -1))
     mlp, s, curve = params["mlp"], opt.init(params["mlp"]), []
-    from mjx_guidedog.progress import Progress
     bar = Progress(EVALS * chunk, unit="steps", desc="intent decoder")
     for c in range(EVALS):
         mlp, s, l = steps(mlp, s, params["norm"], jax.random.fold_in(key, c))
