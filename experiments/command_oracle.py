@@ -1,7 +1,7 @@
 """How well could a base policy follow the person if its reference were commanded perfectly?
 
     python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
-        [--gains 0.5 1] [--force-cap N] [--anchors-per-cycle N] [--hold-heading RAD] [--stride-share S]
+        [--gains 0.5 1] [--force-cap N] [--dr] [--anchors-per-cycle N] [--hold-heading RAD] [--stride-share S]
         [--mirror] [--net] [--decoder PATH] [--push STEPS]
         [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
 
@@ -22,6 +22,9 @@ control steps with no person (pushes as in training, DR off; follow_eval's push 
 imitation return and falls, and the decoder's return against the base's. Why: a decoder that
 reads a push as a person's pull commands a turn or a change of speed nobody asked for; the
 issue's target keeps >= 90% of the pre-trained policy's return there.
+`--dr` turns domain randomisation on in every episode (REFERENCE §7's ranges, drawn per episode,
+the same draws for every row and its twin): whether a result holds on robots unlike the nominal
+one, as a real one is.
 `--force-cap N` caps the hand's force at N newtons (perturb.feedback_force_n = [N, N]; default:
 the residual preset's 30 N), as the residual runs with a lower cap do. `--anchors-per-cycle 2`
 re-anchors the reference twice per cycle (episode.anchors_per_cycle); unset, the base's own.
@@ -86,6 +89,8 @@ def add_command_args(p) -> None:
     pt.add_anchoring_args(p)
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
+    p.add_argument("--dr", action="store_true",
+                   help="domain randomisation on in every episode (mass, friction, motor strength, latency; default off)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
 
@@ -204,7 +209,7 @@ def main(argv=None) -> int:
     cfg, cap = command_env_config(a, pol)
     if a.mirror:  # start phases whose mirror images (half a cycle on) are drawn as often
         cfg = pt.whole_cycle_starts(cfg)
-    env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)
+    env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps, dr=a.dr), num_envs=a.episodes)
     ctrls = {"base": PolicyController(env, pol)}
     ctrls.update({f"oracle x{g:g}": IntentCommandController(env, pol, g) for g in a.gains})
     if dec is not None:  # deployable: the decoder's command instead of the true intent's
@@ -229,7 +234,7 @@ def main(argv=None) -> int:
     if a.push:  # the same push episodes (key) for the base and every decoder row
         from mjx_guidedog.evaluation import eval_env_config
 
-        p_env = GuideDogEnv(eval_env_config(cfg, a.push, "random", dr=False), num_envs=a.episodes)
+        p_env = GuideDogEnv(eval_env_config(cfg, a.push, "random", dr=a.dr), num_envs=a.episodes)
         p_ctrls = {"base": PolicyController(p_env, pol)}
         if dec is not None:
             p_ctrls.update({f"decoder x{g:g}": DecoderCommandController(p_env, pol, dec[0], dec[1]["window"], dec[1]["features"], g)
@@ -247,7 +252,7 @@ def main(argv=None) -> int:
     lines = ["# Following with a perfectly commanded reference (oracle)", "",
              *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}`; {a.episodes} episodes of {a.steps} control steps: 1 s walking, then "
-             f"up to 4 s of one reactive feedback intent (the residual preset's forces, capped at {cap:g} N, DR off, "
+             f"up to 4 s of one reactive feedback intent (the residual preset's forces, capped at {cap:g} N, DR {'on' if a.dr else 'off'}, "
              f"{a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error, "
              f"start phase {'uniform over the whole cycle' if a.mirror else 'the env default'}, deterministic "
              f"policy, seed {a.seed}, the same episodes for every row). Command ranges: clip rate {a.rates[0]:g}-"
@@ -272,7 +277,7 @@ def main(argv=None) -> int:
               + ".", ""]
     if pushes:
         ret = lambda s: s["episode_return"]["mean"]
-        lines += [f"Random pushes, no person ({a.episodes} episodes of {a.push} steps, DR off, the same for every row):", "",
+        lines += [f"Random pushes, no person ({a.episodes} episodes of {a.push} steps, DR {'on' if a.dr else 'off'}, the same for every row):", "",
                   "| controller | return (mean +- 95% CI) | x the base's | ended early |", "|---|---:|---:|---:|"]
         lines += [f"| {label} | {ret(s):.1f} +- {s['episode_return']['ci95']:.1f} | {ret(s) / ret(pushes['base']):.1%} | "
                   f"{s['fell_rate']:.2f} |" for label, s in pushes.items()]
@@ -288,7 +293,7 @@ def main(argv=None) -> int:
          "policy": pt.repo_path(a.policy), "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rates": a.rates,
          "yaw_rates": a.yaw_rates, "gains": a.gains, "force_cap_n": cap, "anchors_per_cycle": a.anchors_per_cycle,
          "hold_heading_max_rad": a.hold_heading_max_rad, "reference_stride_share": a.reference_stride_share,
-         "net_of_base_twin": a.net, "decoder": pt.repo_path(a.decoder) if a.decoder else None, "push_steps": a.push, "results": results,
+         "net_of_base_twin": a.net, "dr": a.dr, "decoder": pt.repo_path(a.decoder) if a.decoder else None, "push_steps": a.push, "results": results,
          "random_push": pushes}, indent=2))
     print(f"wrote {a.out_dir / 'command_oracle.md'} ({wall:.0f} s)")
     return 0

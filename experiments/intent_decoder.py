@@ -2,7 +2,7 @@
 that follows the person (command_oracle.py --decoder) and for the residual stage.
 
     python experiments/intent_decoder.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
-        [--force-cap N] [--anchors-per-cycle N] [--hold-heading RAD] [--stride-share S]
+        [--force-cap N] [--dr] [--anchors-per-cycle N] [--hold-heading RAD] [--stride-share S]
         [--oracle-share 0.5] [--window 16] [--hidden 128] [--train-steps 4000] [--batch 2048]
         [--episodes 600] [--steps 165] [--seed 1] [--out-dir DIR] [--tiny]
 
@@ -14,7 +14,7 @@ classifier's sensor features: joint torque, joint velocity, roll, pitch and thei
 hidden ReLU layer; 5 classes) on its own:
 
   episodes  the follow evaluation's (mjx_guidedog/follow_eval.py: 1 s walking, then 4 s of one
-            reactive feedback intent, DR off) with the command ranges and force cap given, as
+            reactive feedback intent, DR off unless --dr) with the command ranges and force cap given, as
             command_oracle.py builds them, started at phases over the clip's whole cycle. A
             share `--oracle-share` of them is walked with the true intent's command
             (controllers.IntentCommandController), the rest by the policy alone, so the windows
@@ -220,7 +220,7 @@ def main(argv=None) -> int:
     pol = policy_lib.load(a.policy)
     cfg, cap = co.command_env_config(a, pol)
     cfg = pt.whole_cycle_starts(cfg)  # every start phase (command_oracle --mirror's episodes too)
-    env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps), num_envs=a.episodes)
+    env = GuideDogEnv(follow_eval.follow_env_config(cfg, a.steps, dr=a.dr), num_envs=a.episodes)
     k_roll, k_split, k_train = jax.random.split(jax.random.PRNGKey(a.seed), 3)
     n_oracle = int(round(a.oracle_share * a.episodes))
     gains = np.r_[np.ones(n_oracle), np.zeros(a.episodes - n_oracle)]
@@ -239,7 +239,7 @@ def main(argv=None) -> int:
     a.out_dir.mkdir(parents=True, exist_ok=True)
     meta = {"window": a.window, "features": list(FEATURES), "policy": pt.repo_path(a.policy),
             "force_cap_n": cap, "rates": a.rates, "yaw_rates": a.yaw_rates, "seed": a.seed,
-            "oracle_share": a.oracle_share, "test_balanced_accuracy": res["all"]["balanced_accuracy"]}
+            "oracle_share": a.oracle_share, "dr": a.dr, "test_balanced_accuracy": res["all"]["balanced_accuracy"]}
     intent_lib.save_decoder(a.out_dir / "decoder.msgpack", params, meta)
     plot(curve, a.out_dir / "intent_decoder.png")
     wall = time.time() - t0
@@ -249,7 +249,7 @@ def main(argv=None) -> int:
     lines = ["# An intent decoder trained off-line on follow episodes", "",
              *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}`; {a.episodes} follow-evaluation episodes of {a.steps} control steps "
-             f"(1 s walking, then up to 4 s of one reactive feedback intent, capped at {cap:g} N, DR off, start phases over "
+             f"(1 s walking, then up to 4 s of one reactive feedback intent, capped at {cap:g} N, DR {'on' if a.dr else 'off'}, start phases over "
              f"the whole cycle, seed {a.seed}), "
              f"{n_oracle} of them walked with the true intent's command (clip rate {a.rates[0]:g}-{a.rates[1]:g}, "
              f"yaw rate {a.yaw_rates[0]:+g} to {a.yaw_rates[1]:+g} rad/s), the rest by the policy alone. Decoder: the "

@@ -59,9 +59,10 @@ FALL_CAUSES = ("contact", "root_pos", "root_rot", "joint_limit", "unstable")  # 
 INTENT_NAMES = ("pull_back", "push_forward", "twist_left", "twist_right")
 
 
-def follow_env_config(cfg: EnvConfig, steps: int = 165) -> EnvConfig:
-    """cfg with one 4 s reactive feedback interval after 1 s of walking, no pushes, no DR."""
-    cfg = eval_env_config(cfg, steps, "feedback", dr=False)
+def follow_env_config(cfg: EnvConfig, steps: int = 165, dr: bool = False) -> EnvConfig:
+    """cfg with one 4 s reactive feedback interval after 1 s of walking, no pushes, no DR (the
+    protocol of every follow table; `dr` turns domain randomisation on, a robustness check)."""
+    cfg = eval_env_config(cfg, steps, "feedback", dr=dr)
     return dataclasses.replace(cfg, perturb=dataclasses.replace(
         cfg.perturb, feedback_model="reactive", feedback_off_s=(1.0, 1.0), feedback_on_s=(4.0, 4.0)))
 

@@ -524,11 +524,13 @@ def test_intent_decoder_tiny(tmp_path):
     md = (out / "intent_decoder.md").read_text()
     assert "Command: `python experiments/intent_decoder.py --tiny" in md and _png_ok(out / "intent_decoder.png")
     co = tmp_path / "co"
-    r = _script("command_oracle.py", "--tiny", "--decoder", out / "decoder.msgpack", "--push", 40, "--out-dir", co)
+    r = _script("command_oracle.py", "--tiny", "--decoder", out / "decoder.msgpack", "--push", 40, "--dr", "--out-dir", co)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert json.loads((co / "command_oracle.json").read_text())["dr"] is True
+    assert "DR on" in (co / "command_oracle.md").read_text()
     push = json.loads((co / "command_oracle.json").read_text())["random_push"]
     assert set(push) == {"base", "decoder x1"} and all(0.0 <= s["fell_rate"] <= 1.0 for s in push.values())
-    assert "Random pushes, no person (4 episodes of 40 steps" in (co / "command_oracle.md").read_text()
+    assert "Random pushes, no person (4 episodes of 40 steps, DR on" in (co / "command_oracle.md").read_text()
     rows = json.loads((co / "command_oracle.json").read_text())["results"]
     assert set(rows) == {"base", "oracle x1", "decoder x1"}
     assert 0.0 <= rows["decoder x1"]["intent_decoded"] <= 1.0 and "intent_decoded" not in rows["oracle x1"]

@@ -419,6 +419,13 @@ def test_intent_decoder_file_and_command_controller(tmp_path):
     with pytest.raises(GuidedogInputError, match="not found"):
         intent_lib.load_decoder(tmp_path / "none.msgpack")
 
+    # the follow episodes with domain randomisation for robustness checks (command_oracle --dr)
+    from mjx_guidedog import follow_eval
+    from mjx_guidedog.env import EnvConfig
+
+    assert follow_eval.follow_env_config(EnvConfig(), 60, dr=True).dr.enabled
+    assert not follow_eval.follow_env_config(EnvConfig(), 60).dr.enabled
+
     pol = SimpleNamespace(obs_dim=3, act=lambda obs: jnp.full(obs.shape[:-1] + (12,), 0.25))
     ctrl = DecoderCommandController(None, pol, loaded, K, feats, gain=0.5)
     carry = ctrl.init(2)
