@@ -772,6 +772,38 @@ def test_compare_runs_from_committed_runs(tmp_path):
     assert "no metrics.jsonl" in r.stderr
 
 
+def test_run_diff_tells_a_copy_from_another_run(tmp_path):
+    """Step-by-step metrics of committed GPU runs: a copy of a run (its policy file changed by one
+    byte) is the same run at every step, the bf16 run of the same command differs from the first
+    logged step on; one-line errors (exit 2, nothing written) for one run and a folder without
+    metrics."""
+    runs = EXP / "results" / "pretrain_gpu_h100_random_critic_dtype"
+    f32, bf16 = runs / "float32", runs / "bfloat16"
+    for name, d in (("a", f32), ("b", f32)):
+        (tmp_path / name).mkdir()
+        shutil.copy(d / "metrics.jsonl", tmp_path / name / "metrics.jsonl")
+    (tmp_path / "a" / "policy.msgpack").write_bytes(b"\x00\x01")
+    (tmp_path / "b" / "policy.msgpack").write_bytes(b"\x00\x02")
+    out = tmp_path / "diff"
+    r = _script("run_diff.py", "--run", tmp_path / "a", "--run", tmp_path / "b", "--run", bf16, "--out-dir", out, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    blob = json.loads((out / "run_diff.json").read_text())
+    copy, other = blob["runs"]
+    n = len((f32 / "metrics.jsonl").read_text().splitlines())
+    assert copy["compare"]["identical"] and copy["compare"]["common_steps"] == n and copy["same_policy"] is False
+    assert not other["compare"]["identical"] and other["same_policy"] is None
+    first = json.loads((f32 / "metrics.jsonl").read_text().splitlines()[0])["step"]
+    assert other["compare"]["first_differing_step"] == first
+    assert all(t["metric"] not in ("wall_time_s", "env_steps_per_s") for t in other["compare"]["last_step_top"])
+    rows = _rows((out / "run_diff.md").read_text())
+    assert rows[1][2] == "yes" and rows[2][2] == "no" and rows[1][-1] == "no"
+    bad = tmp_path / "bad"
+    for args in ([f32], [f32, tmp_path]):
+        r = _script("run_diff.py", *[x for a in args for x in ("--run", a)], "--out-dir", bad)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()[-1]) < 300 and not bad.exists(), r.stderr
+    assert "metrics.jsonl" in r.stderr
+
+
 def test_classifier_scaling_table_and_plot(tmp_path):
     """The scaling page from the committed CPU classifier runs: sorted by env steps, the seen set
     shown where a run has one, a clear error for a folder without results."""
