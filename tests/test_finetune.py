@@ -353,6 +353,43 @@ def test_residual_reads_the_intent_decoder(base_policy, tmp_path):
     assert 0.0 <= summary["intent_decoded"] <= 1.0
 
 
+def test_residual_starts_from_an_offline_intent_decoder(base_policy, tmp_path):
+    """intent_init: the residual's decoder starts from a save_decoder file (its own normalisation
+    too); intent_lr 0 keeps it as it is through the shared step (loss still logged), the default
+    trains it; a file of another window, width or feature set is refused naming it, and
+    intent_init without intent_hidden by validate."""
+    from mjx_guidedog.agents import intent as intent_lib
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog.stages import pretrained, residual
+
+    K, H = 4, 16
+    cfg = dataclasses.replace(residual.PRESETS["smoke"], init=str(base_policy), obs_window=K, intent_hidden=H)
+    F = residual.ResidualTrainer(cfg, pretrained.load(base_policy), None).feat_dim
+    params = intent_lib.init_params(jax.random.PRNGKey(7), K, F, H, np.full(F, 0.5), np.full(F, 2.0))
+    path = tmp_path / "decoder.msgpack"
+    intent_lib.save_decoder(path, params, {"window": K, "features": ["torque"]})
+    cfg = dataclasses.replace(cfg, intent_init=str(path))
+    assert "intent_hidden" in dataclasses.replace(cfg, intent_hidden=0).validate()
+    start = residual.load_intent_init(cfg, {})
+    residual.check_inputs(cfg)
+    # (intent_lr < 0, the default, trains it: test_residual_reads_the_intent_decoder)
+    trainer = residual.ResidualTrainer(dataclasses.replace(cfg, intent_lr=0.0), pretrained.load(base_policy), None, start)
+    ts = trainer.init(jax.random.PRNGKey(0))
+    for a, b in zip(jax.tree_util.tree_leaves(ts.intent.params), jax.tree_util.tree_leaves(params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    ts, _ = trainer.collect_random(ts)
+    ts2, metrics = trainer.iterate(ts)
+    assert np.isfinite(float(metrics["intent_loss"])) and int(ts2.intent.step) == cfg.classifier_updates_per_iter
+    assert not _changed(params, ts2.intent.params)  # frozen: Adam steps of size 0
+    for bad, what in ((dataclasses.replace(cfg, obs_window=K + 1), "window 4"),
+                      (dataclasses.replace(cfg, intent_hidden=H * 2), "16 hidden"),
+                      (cfg, "joint_vel")):
+        meta = {"features": ["torque", "joint_vel"]} if bad is cfg else {}
+        with pytest.raises(GuidedogInputError, match=what) as e:
+            residual.load_intent_init(bad, meta)
+        assert str(path) in str(e.value)
+
+
 def test_intent_decoder_learns_which_way_from_a_window():
     """The decoder's updates (the residual stage's intent_updates) fit windows whose class shows in
     one feature over the window, and the labels follow the feedback state: 0 without feedback,

@@ -100,6 +100,15 @@ class ResidualConfig:
     # instead of the decoder's probabilities (the decoder still trains and is scored): whether a
     # residual that KNOWS the way learns to go that way. No deployed robot has this input.
     intent_oracle: bool = False
+    # an intent decoder fitted off-line (experiments/intent_decoder.py's decoder.msgpack) to start
+    # the decoder from, instead of fresh weights; its window must be obs_window, its hidden units
+    # intent_hidden and its features the classifier's. Why: trained from scratch in the
+    # residual's own episodes the decoder named the acting intent in 35% of the follow
+    # evaluation's feedback steps, the off-line one 81-83% (experiments/results/intent_decoder/).
+    intent_init: str = ""
+    # the decoder's learning rate in the shared step; < 0: classifier_lr; 0: frozen (its loss and
+    # accuracy are still computed and logged in the same jitted step)
+    intent_lr: float = -1.0
     # gain of a reference-command prior from the intent decoder (env.episode.reference_command; 0 =
     # none): the command the decoder's probabilities ask for (controllers.intent_command: the
     # expected pull back -> slowest rate, push forward -> fastest, twist -> largest yaw rate that
@@ -132,6 +141,8 @@ class ResidualConfig:
             return "obs_window must be >= 0"
         if self.intent_hidden < 0 or (self.intent_hidden and not self.obs_window):
             return "intent_hidden must be >= 0, and > 0 only with obs_window > 0 (the steps it reads)"
+        if self.intent_init and not self.intent_hidden:
+            return "intent_init starts the intent decoder from a file: set intent_hidden > 0 (its hidden units) too"
         if self.intent_oracle and not self.intent_hidden:
             return "intent_oracle replaces the intent decoder's input: set intent_hidden > 0 too"
         if self.intent_command < 0 or (self.intent_command and not (self.intent_hidden and self.env.episode.reference_command)):
@@ -211,7 +222,9 @@ class ResidualTrainer(MeshParallel):
     (`train.devices`, several processes): envs, replay buffer, the per-env torque rings and the
     labelled-window ring are split over the mesh; REDQ and classifier gradients are averaged."""
 
-    def __init__(self, cfg: ResidualConfig, pre: pretrained.Pretrained, cls_init: tuple | None):
+    def __init__(self, cfg: ResidualConfig, pre: pretrained.Pretrained, cls_init: tuple | None,
+                 intent_init: dict | None = None):
+        """intent_init: the parameters of cfg.intent_init (load_intent_init's), or None: fresh."""
         self.cfg, self.loop, self.env_cfg, self.redq_cfg = cfg, cfg.train, cfg.env, cfg.redq
         l = cfg.train
         if pre.obs_dim != BASE_OBS_DIM:
@@ -230,6 +243,7 @@ class ResidualTrainer(MeshParallel):
         self.features = tuple(meta.get("features", ("torque",)))
         self.feat_dim = clf.features_width(self.features)
         check_obs_window(cfg, self.window)
+        self.intent_params0 = intent_init
         base_feat = pretrained.hidden_widths(pre.actor)[-1]  # the base's feature vector: its last hidden layer
         self.res_obs_dim = (12 + base_feat + 1 + cfg.obs_window * self.feat_dim
                             + (intent_lib.NUM_CLASSES if cfg.intent_hidden else 0))
@@ -268,10 +282,12 @@ class ResidualTrainer(MeshParallel):
                            lr=c.classifier_lr)
         E, T = l.num_envs, self.window
         intent = None
-        if c.intent_hidden:  # normalised as the classifier normalises its features
+        lr = c.classifier_lr if c.intent_lr < 0 else c.intent_lr
+        if self.intent_params0 is not None:  # a decoder fitted off-line, with its own normalisation
+            intent = clf.train_state(self.intent_params0, clf.make_optimizer(lr))
+        elif c.intent_hidden:  # normalised as the classifier normalises its features
             n = cls.params["norm"]
-            intent = intent_lib.init(k_i, c.obs_window, self.feat_dim, c.intent_hidden, n["mean"], n["std"],
-                                     lr=c.classifier_lr)
+            intent = intent_lib.init(k_i, c.obs_window, self.feat_dim, c.intent_hidden, n["mean"], n["std"], lr=lr)
         C = c.window_capacity
         ts = ResidualState(
             agent=self.agent.init(k_a), norm=nz.init(self.res_obs_dim), cls=cls, intent=intent,
@@ -504,9 +520,27 @@ def default_run_name(cfg) -> str:
 
 def check_inputs(cfg) -> None:
     pretrained.load(cfg.init)
+    meta = clf.load_classifier(cfg.classifier)[1] if cfg.classifier else {}
     if cfg.classifier:
-        _, meta = clf.load_classifier(cfg.classifier)
         check_obs_window(cfg, int(meta.get("window") or cfg.classifier_window))
+    load_intent_init(cfg, meta)
+
+
+def load_intent_init(cfg, cls_meta: dict) -> dict | None:
+    """The parameters of cfg.intent_init (None when unset), checked against the run: its window
+    is obs_window, its hidden units intent_hidden, its features the classifier's (cls_meta: the
+    loaded classifier's meta, {} for a fresh one)."""
+    if not cfg.intent_init:
+        return None
+    params, meta = intent_lib.load_decoder(cfg.intent_init)
+    features = list(cls_meta.get("features", ("torque",)))
+    got = (int(meta["window"]), intent_lib.hidden_size(params), list(meta["features"]))
+    want = (cfg.obs_window, cfg.intent_hidden, features)
+    if got != want:
+        raise GuidedogInputError(cfg.intent_init, f"a decoder of window {got[0]}, {got[1]} hidden units and features "
+                                 f"{got[2]}; this run needs window {want[0]} (obs_window), {want[1]} (intent_hidden) "
+                                 f"and the classifier's {want[2]}")
+    return params
 
 
 def check_obs_window(cfg, window: int) -> None:
@@ -519,7 +553,7 @@ def check_obs_window(cfg, window: int) -> None:
 def run(cfg: ResidualConfig, run_dir: Path) -> int:
     pre = pretrained.load(cfg.init)
     cls_init = clf.load_classifier(cfg.classifier) if cfg.classifier else None
-    trainer = ResidualTrainer(cfg, pre, cls_init)
+    trainer = ResidualTrainer(cfg, pre, cls_init, load_intent_init(cfg, cls_init[1] if cls_init else {}))
     meta = {"stage": "residual", "config": config_lib.to_dict(cfg), "base": pre.source}
     rc = train(trainer, run_dir, cfg.seed, meta, init_state=trainer.init, desc="residual")
     if rc == 0 and cfg.follow_episodes > 0 and distributed.is_primary():  # process 0 of several writes it
