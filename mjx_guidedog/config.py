@@ -108,10 +108,7 @@ def _set(cfg, parts: list[str], raw: Any, key: str, source: str):
             if not isinstance(raw, dict):
                 raise GuidedogInputError(source, f"{key} is a section; set one of its fields")
             return dataclasses.replace(cfg, **{name: from_dict(types_[name], raw, source, key + ".")})
-        val = _parse(raw, types_[name], key, source)
-        new = dataclasses.replace(cfg, **{name: val})
-        _validate(new, source)
-        return new
+        return dataclasses.replace(cfg, **{name: _parse(raw, types_[name], key, source)})
     return dataclasses.replace(cfg, **{name: _set(getattr(cfg, name), parts[1:], raw, key, source)})
 
 
@@ -123,14 +120,27 @@ def _validate(cfg, source: str):
             raise GuidedogInputError(source, problem)
 
 
+def _validate_tree(cfg, source: str):
+    """validate() every config section, the innermost first (as from_dict does)."""
+    for f in dataclasses.fields(cfg):
+        sub = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(sub) and not isinstance(sub, type):
+            _validate_tree(sub, source)
+    _validate(cfg, source)
+
+
 def override(cfg, assignments: Iterable[str], source: str = "--set"):
-    """Apply 'a.b.c=value' strings to a frozen dataclass config; returns a new config."""
+    """Apply 'a.b.c=value' strings to a frozen dataclass config; returns a new config. Each key and
+    value is checked as it is read, the sections' cross-field rules once all are applied, so the
+    order of the assignments does not matter (`obs_window=16 classifier_window=16` and the
+    reverse both hold where the preset's window is 8)."""
     for a in assignments:
         if "=" not in a:
             raise GuidedogInputError(source, f"{a!r} is not of the form key=value")
         key, raw = a.split("=", 1)
         key = key.strip()
         cfg = _set(cfg, key.split("."), raw.strip(), key, source)
+    _validate_tree(cfg, source)
     return cfg
 
 

@@ -235,6 +235,21 @@ def test_correction_weight_charges_the_applied_correction(base_policy):
         config_lib.override(smoke, ["correction_weight=-0.1"])
 
 
+def test_overrides_are_checked_once_all_are_applied():
+    """A cross-field rule (obs_window <= classifier_window) holds whatever the order of --set."""
+    from mjx_guidedog.errors import GuidedogInputError
+    from mjx_guidedog.stages import residual
+
+    smoke = residual.PRESETS["smoke"]  # classifier_window 8
+    for sets in (["obs_window=16", "classifier_window=16"], ["classifier_window=16", "obs_window=16"]):
+        cfg = config_lib.override(smoke, sets)
+        assert (cfg.obs_window, cfg.classifier_window) == (16, 16)
+    with pytest.raises(GuidedogInputError, match="obs_window must be at most classifier_window"):
+        config_lib.override(smoke, ["obs_window=16"])
+    with pytest.raises(GuidedogInputError, match="unknown config key 'obs_windw'"):  # keys still checked as read
+        config_lib.override(smoke, ["obs_windw=1", "classifier_window=16"])
+
+
 def test_push_window_shifts_and_restarts_at_an_episode_end():
     from mjx_guidedog.controllers import push_window
 
