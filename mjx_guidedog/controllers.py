@@ -97,26 +97,29 @@ def intent_command(intent_probs, gain: float):
     return gain * intent_probs[..., 1:] @ jnp.asarray(INTENT_COMMANDS, intent_probs.dtype)
 
 
-def compose(a_base, delta, prob, scale: float, gate: bool, command_prior=None):
-    """Final action: the base action plus the scaled correction, gated by P(human) when `gate`.
-    A correction with 12 + 2 entries also carries a reference command (the env's
-    episode.reference_command), gated the same way: with no human force (P ~ 0) the command is 0,
-    the clip as recorded. `command_prior` (..., 2), if given, is added to the correction's command
-    before the gate (intent_command: the residual learns what to add to it)."""
+def compose(a_base, delta, prob, scale: float, gate: bool, command_prior=None, command_scale: float = 1.0):
+    """Final action: the base action plus the scaled correction, gated by P(human) when `gate`
+    (scale 0: no joint correction). A correction with 12 + 2 entries also carries a reference
+    command (the env's episode.reference_command), command_scale x its entries, gated the same
+    way: with no human force (P ~ 0) the command is 0, the clip as recorded. `command_prior`
+    (..., 2), if given, is added to the correction's command before the gate (intent_command: the
+    residual learns what to add to it)."""
     g = prob[..., None] if gate else 1.0
     a = jnp.clip(a_base + scale * g * delta[..., :12], -1.0, 1.0)
     if delta.shape[-1] > 12:
-        cmd = delta[..., 12:] if command_prior is None else delta[..., 12:] + command_prior
+        cmd = command_scale * delta[..., 12:]
+        cmd = cmd if command_prior is None else cmd + command_prior
         a = jnp.concatenate([a, jnp.clip(g * cmd, -1.0, 1.0)], -1)
     return a
 
 
-def residual_action(a_base, delta, prob, intent, scale: float, gate: bool, command_gain: float = 0.0):
+def residual_action(a_base, delta, prob, intent, scale: float, gate: bool, command_gain: float = 0.0,
+                    command_scale: float = 1.0):
     """The residual stage's applied action (training and evaluation alike): compose with, for
     command_gain > 0, the intent decoder's command (intent_command of `intent`, (..., 5)) as the
-    prior the residual's command entries are added to."""
+    prior the residual's command entries (x command_scale) are added to."""
     prior = intent_command(intent, command_gain) if command_gain else None
-    return compose(a_base, delta, prob, scale, gate, prior)
+    return compose(a_base, delta, prob, scale, gate, prior, command_scale)
 
 
 def correction_size(a, a_base):
@@ -178,14 +181,15 @@ class ResidualController:
 
     def __init__(self, env, base_actor, base_norm, residual_actor_net, residual_params, residual_norm,
                  classifier: ClassifierHook, scale: float, gate: bool = True, use_residual: bool = True,
-                 obs_window: int = 0, intent_params=None, intent_oracle: bool = False, intent_command_gain: float = 0.0):
+                 obs_window: int = 0, intent_params=None, intent_oracle: bool = False, intent_command_gain: float = 0.0,
+                 command_scale: float = 1.0):
         self.env = env
         self.base_actor, self.base_norm = base_actor, base_norm
         self.net, self.params, self.norm = residual_actor_net, residual_params, residual_norm
         self.classifier, self.scale, self.gate, self.use_residual = classifier, scale, gate, use_residual
         self.obs_window = int(obs_window)
         self.intent_params, self.intent_oracle = intent_params, intent_oracle
-        self.intent_command_gain = float(intent_command_gain)
+        self.intent_command_gain, self.command_scale = float(intent_command_gain), float(command_scale)
 
     def init(self, num_envs):
         ring = None
@@ -214,7 +218,8 @@ class ResidualController:
         if not self.use_residual:
             return a_base
         delta = nets.deterministic_action(self.net, self.params, nz.normalize(self.norm, res_obs))
-        return residual_action(a_base, delta, prob, intent, self.scale, self.gate, self.intent_command_gain)
+        return residual_action(a_base, delta, prob, intent, self.scale, self.gate, self.intent_command_gain,
+                               self.command_scale)
 
     def observe(self, carry, state):
         cls_carry, ring = carry

@@ -165,6 +165,16 @@ def test_intent_command_prior():
     ok = dataclasses.replace(smoke, env=dataclasses.replace(smoke.env, episode=ep), obs_window=4, intent_hidden=8,
                              intent_command=1.0)
     assert ok.validate() is None
+    # command_scale: the residual's command entries shrink before the prior is added; residual_scale
+    # 0: the joints are the base's, only the command is the residual's
+    a = residual_action(a_base, delta, p, probs, 0.0, True, 1.0, command_scale=0.2)
+    np.testing.assert_allclose(a[:, :12], a_base)
+    np.testing.assert_allclose(a[:, 12:], [[0.1, 0.1], [-0.9, 0.1], [0.05, -0.45], [0.0, 0.0]], atol=1e-6)
+    assert ok.validate() is None and dataclasses.replace(ok, residual_scale=0.0, command_scale=0.2).validate() is None
+    for bad, what in ((dict(residual_scale=-0.1), "residual_scale"), (dict(command_scale=0.0), "command_scale"),
+                      (dict(residual_scale=0.0, correction_weight=0.1), "correction_weight")):
+        assert what in dataclasses.replace(ok, **bad).validate()
+    assert "reference_command" in dataclasses.replace(smoke, residual_scale=0.0).validate()
 
 
 def test_handle_force_in_the_heading_frame():
@@ -387,8 +397,14 @@ def test_residual_starts_from_an_offline_intent_decoder(base_policy, tmp_path):
     assert "intent_hidden" in dataclasses.replace(cfg, intent_hidden=0).validate()
     start = residual.load_intent_init(cfg, {})
     residual.check_inputs(cfg)
-    # (intent_lr < 0, the default, trains it: test_residual_reads_the_intent_decoder)
-    trainer = residual.ResidualTrainer(dataclasses.replace(cfg, intent_lr=0.0), pretrained.load(base_policy), None, start)
+    # (intent_lr < 0, the default, trains it: test_residual_reads_the_intent_decoder). Here as a
+    # command-only residual (residual_scale 0, its command entries x 0.2 on the decoder's prior):
+    # no joint correction, so no correction cost and finite rewards
+    ep = dataclasses.replace(cfg.env.episode, reference_command=True)
+    ccfg = dataclasses.replace(cfg, intent_lr=0.0, residual_scale=0.0, command_scale=0.2, intent_command=1.0,
+                               env=dataclasses.replace(cfg.env, episode=ep))
+    assert ccfg.validate() is None
+    trainer = residual.ResidualTrainer(ccfg, pretrained.load(base_policy), None, start)
     ts = trainer.init(jax.random.PRNGKey(0))
     for a, b in zip(jax.tree_util.tree_leaves(ts.intent.params), jax.tree_util.tree_leaves(params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -396,6 +412,8 @@ def test_residual_starts_from_an_offline_intent_decoder(base_policy, tmp_path):
     ts2, metrics = trainer.iterate(ts)
     assert np.isfinite(float(metrics["intent_loss"])) and int(ts2.intent.step) == cfg.classifier_updates_per_iter
     assert not _changed(params, ts2.intent.params)  # frozen: Adam steps of size 0
+    assert np.all(np.isfinite(np.asarray(ts2.buffer.data.reward[:int(ts2.buffer.size)])))
+    assert float(metrics["correction_cost"]) == 0.0 and trainer.act_dim == 14
     for bad, what in ((dataclasses.replace(cfg, obs_window=K + 1), "window 4"),
                       (dataclasses.replace(cfg, intent_hidden=H * 2), "16 hidden"),
                       (cfg, "joint_vel")):

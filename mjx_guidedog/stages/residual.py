@@ -12,8 +12,9 @@ argument). Per control step:
     action    = clip(a_base + residual_scale * p * delta, -1, 1)    (gated by p: a push, p ~ 0,
                                                                      leaves the base policy alone;
                                                                      with reference_command 2 more
-                                                                     entries, clip(p * (delta_c +
-                                                                     intent_command prior)))
+                                                                     entries, clip(p * (command_scale
+                                                                     * delta_c + intent_command
+                                                                     prior)))
 Reward: the fine-tune terms of the paper (r_f torque, r_h torso height, weights 0.05 / 0.01 with
 the imitation terms at 0.45 / 0.04 / 0.2 / 0.15 / 0.1) plus a follow term r_follow =
 exp(-(|F_handle| / follow_scale_n)^2) (weight w_follow): the person's force at the handle, which
@@ -66,7 +67,14 @@ class ResidualConfig:
     seed: int = 0
     init: str = ""  # the frozen pre-trained run / policy (required)
     classifier: str = ""  # a classifier.msgpack to start from; "" = a fresh LSTM
-    residual_scale: float = 0.3  # largest correction, normalised action units
+    residual_scale: float = 0.3  # largest correction, normalised action units; 0 = none (command only)
+    # the residual's reference-command entries (env.episode.reference_command) are command_scale x
+    # its actor's, in the env's command units ([-1, 1] spans each command range), added to the
+    # intent_command prior. 1 = the whole range. Why smaller: with the prior already going the
+    # commanded way (controllers.DecoderCommandController: 90% / 93% net, 102-103% of the push
+    # return, experiments/results/intent_decoder/), the residual then refines it instead of
+    # replacing it, and its exploration noise moves the command by at most this much.
+    command_scale: float = 1.0
     # reward cost of the applied joint correction: correction_weight * mean_j ((a - a_base) /
     # residual_scale)^2, in [0, correction_weight] per step (the imitation terms sum to <= 0.94).
     # Residual RL keeps corrections small this way; at a low force cap the follow terms give
@@ -149,10 +157,12 @@ class ResidualConfig:
             return "intent_command must be >= 0, and > 0 only with intent_hidden > 0 and env.episode.reference_command"
         if self.redq.mirror_weight > 0:
             return "redq.mirror_weight is for the pretrain and finetune stages (the residual's input has no mirror image)"
-        if not self.residual_scale > 0:
-            return "residual_scale must be > 0"
-        if self.correction_weight < 0:
-            return "correction_weight must be >= 0"
+        if not self.residual_scale >= 0 or not self.command_scale > 0:
+            return "residual_scale must be >= 0 and command_scale > 0"
+        if self.residual_scale == 0 and not self.env.episode.reference_command:
+            return "residual_scale 0 leaves the residual nothing to act on: set env.episode.reference_command (its command entries)"
+        if self.correction_weight < 0 or (self.correction_weight and self.residual_scale == 0):
+            return "correction_weight must be >= 0, and 0 with residual_scale 0 (no joint correction to charge)"
         if not self.classifier and self.obs_window > self.classifier_window:
             return "obs_window must be at most classifier_window (the fresh classifier's window)"
         return None
@@ -321,7 +331,7 @@ class ResidualTrainer(MeshParallel):
             else:
                 delta = agent.explore_per_env(ts.agent.actor, nz.normalize(ts.norm, res_obs), keys)
             a = residual_action(a_base, delta, prob, intent_now, c.residual_scale, c.gate_by_classifier,
-                                c.intent_command)
+                                c.intent_command, c.command_scale)
             nxt = jax.vmap(env.step)(state, a)
             cls_carry, p_next = clf.env_stream_step(cls_params, cls_carry, env, nxt, self.features)
             nxt = clf.write_classifier(env, nxt, p_next)
@@ -337,7 +347,9 @@ class ResidualTrainer(MeshParallel):
             next_res, _ = residual_observation(self.base_actor, self.base_norm, nxt.info["last_obs"], p_for_next, next_win,
                                                intent_next)
             failure = nxt.done * (1.0 - nxt.info["truncation"])
-            cost = c.correction_weight * correction_cost(a, a_base, c.residual_scale)
+            # (0 without a cost: correction_cost divides by residual_scale, which may be 0)
+            cost = (c.correction_weight * correction_cost(a, a_base, c.residual_scale) if c.correction_weight
+                    else jnp.zeros(a.shape[:-1]))
             reward = nxt.reward - cost  # what the residual learns from (the env's episode_return omits the cost)
             tr = replay.Transition(obs=res_obs, action=delta, reward=reward, next_obs=next_res, discount=1.0 - failure)
             fring = new_ring  # (a zeroed ring is never a labelled window: age restarts at 0)
@@ -607,7 +619,8 @@ def trained_controller(trainer: ResidualTrainer, env, tree: dict, cls_params,
     return ResidualController(env, trainer.base_actor, trainer.base_norm, trainer.agent.actor_net, tree["actor"],
                               tree["norm"], hook, cfg.residual_scale, cfg.gate_by_classifier, use_residual,
                               obs_window=cfg.obs_window, intent_params=tree.get("intent"),
-                              intent_oracle=cfg.intent_oracle, intent_command_gain=cfg.intent_command)
+                              intent_oracle=cfg.intent_oracle, intent_command_gain=cfg.intent_command,
+                              command_scale=cfg.command_scale)
 
 
 def load_run(run_dir: str | Path, trainer: ResidualTrainer | None = None, cfg: ResidualConfig | None = None):
