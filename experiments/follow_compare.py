@@ -2,7 +2,7 @@
 under the same follow and push evaluation.
 
     python experiments/follow_compare.py [--finetune RUN] [--residual RUN] [--base POLICY]
-        [--episodes 100] [--arm-tau S] [--seed 0] [--out-dir DIR]
+        [--decoder FILE] [--episodes 100] [--arm-tau S] [--seed 0] [--out-dir DIR]
 
 RUN: a finished run directory of `--stage finetune` (config.json, policy.msgpack; its classifier is
 read from the config's path) or `--stage residual` (config.json, residual.msgpack and the jointly
@@ -11,6 +11,11 @@ init): that policy alone is the first column. --base POLICY (a pretrain run dire
 file) reads the base from there instead, for run directories copied from the machine that trained
 them, whose configs name the base by its path on that machine (experiments/gpu/
 pretrain_finetune_chain.sh writes /tmp/chain/pretrain); the runs must still name the same one.
+--decoder FILE (an experiments/intent_decoder.py decoder.msgpack) adds a column for the base plus
+that decoder's command alone (controllers.DecoderCommandController, no learned correction, at the
+residual's intent_command gain, else 1): a residual that starts from the same decoder
+(intent_init) next to its own command prior on the same episodes, i.e. what the residual adds.
+It needs an env that takes a reference command (env.episode.reference_command).
 Each controller goes through the same episodes
 (mjx_guidedog/follow_eval.py, same seed):
   follow   1 s walking, then 4 s of one reactive feedback intent (pull back, push forward, twist
@@ -53,6 +58,8 @@ def parse_args(argv=None):
     p.add_argument("--residual", type=Path, help="a finished --stage residual run directory")
     p.add_argument("--base", type=Path, default=None,
                    help="the pre-trained policy the runs start from, in place of the path their configs' init names")
+    p.add_argument("--decoder", type=Path, default=None,
+                   help="an intent decoder file (experiments/intent_decoder.py): adds the base + its command alone")
     p.add_argument("--episodes", type=int, default=100, help="feedback episodes and push episodes per controller")
     p.add_argument("--arm-tau", type=float, default=None, help="perturb.feedback_arm_tau_s (s; default the presets')")
     p.add_argument("--seed", type=int, default=0)
@@ -64,6 +71,8 @@ def parse_args(argv=None):
         p.error("--episodes must be >= 1 and --arm-tau >= 0")
     if a.base is not None and not a.base.exists():
         p.error(f"--base {a.base}: not found (a pretrain run directory or policy file)")
+    if a.decoder is not None and not a.decoder.is_file():
+        p.error(f"--decoder {a.decoder}: not found (a decoder.msgpack of experiments/intent_decoder.py)")
     for flag, d, want in (("--finetune", a.finetune, ("config.json", "policy.msgpack")),
                           ("--residual", a.residual, ("config.json", "residual.msgpack", "classifier.msgpack"))):
         if d is not None:
@@ -82,6 +91,7 @@ def controllers(a):
     from mjx_guidedog.stages import finetune, residual
 
     makers, inits, envs = {}, {}, {}
+    gain = 1.0  # the decoder column's command gain: the residual's own where it has one
     if a.finetune is not None:
         cfg = config_lib.from_dict(finetune.FinetuneConfig, json.loads((a.finetune / "config.json").read_text()))
         tuned = policy_lib.load(a.finetune / "policy.msgpack")
@@ -91,6 +101,7 @@ def controllers(a):
     if a.residual is not None:
         cfg = residual.run_config(a.residual)
         inits["--residual"], envs["residual"] = cfg.init, cfg.env
+        gain = cfg.intent_command or gain
         if a.base is not None:
             cfg = dataclasses.replace(cfg, init=str(a.base))
         _, makers["residual"] = residual.load_run(a.residual, cfg=cfg)
@@ -103,7 +114,23 @@ def controllers(a):
     tau = FINETUNE_PERTURB.feedback_arm_tau_s if a.arm_tau is None else a.arm_tau
     env = dataclasses.replace(env, reward=RewardConfig(), obs=ObsConfig(classifier_input=a.finetune is not None),
                               perturb=dataclasses.replace(env.perturb, feedback_arm_tau_s=tau))
-    return {"pre-trained": lambda e: PolicyController(e, base), **makers}, env, init
+    first = {"pre-trained": lambda e: PolicyController(e, base)}
+    if a.decoder is not None:
+        first["decoder command"] = decoder_maker(a.decoder, env, base, gain)
+    return {**first, **makers}, env, init
+
+
+def decoder_maker(path: Path, env_cfg, base, gain: float):
+    """make_controller(env) for the base plus the command of the decoder in `path` (read and checked
+    once, here: a foreign file or an env without the reference command is a one-line error)."""
+    from mjx_guidedog.agents import intent as intent_lib
+    from mjx_guidedog.controllers import DecoderCommandController
+
+    if not env_cfg.episode.reference_command:
+        raise GuidedogInputError("--decoder", "the run's env takes no reference command "
+                                 "(env.episode.reference_command=false): a decoder's command has nothing to drive")
+    params, meta = intent_lib.load_decoder(path)
+    return lambda e: DecoderCommandController(e, base, params, meta["window"], meta["features"], gain)
 
 
 def target_check(res: dict) -> list[str]:

@@ -733,6 +733,42 @@ def test_follow_scripts_read_a_moved_run_base_from_the_base_flag(smoke_runs, bas
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(ctrl.base_actor), want, strict=True))
 
 
+def test_follow_compare_decoder_column(smoke_runs, base_policy, tmp_path):
+    """follow_compare.py --decoder: a missing file is refused by its flag (exit 2), a run whose env
+    takes no reference command is refused in one line before anything is evaluated, and otherwise
+    the column is the base plus the file's decoder command (its parameters, window and features, the
+    residual's gain)."""
+    import importlib.util
+
+    from mjx_guidedog import policy as policy_lib
+    from mjx_guidedog.agents import intent as intent_lib
+    from mjx_guidedog.controllers import DecoderCommandController
+    from mjx_guidedog.errors import GuidedogInputError
+
+    spec = importlib.util.spec_from_file_location("follow_compare_decoder", Path(__file__).resolve().parents[1]
+                                                  / "experiments" / "follow_compare.py")
+    fc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fc)
+    res = smoke_runs["residual"][0]
+    with pytest.raises(SystemExit) as e:
+        fc.parse_args(["--residual", str(res), "--decoder", str(tmp_path / "nothing.msgpack")])
+    assert e.value.code == 2
+    K, feats, F = 4, ["torque"], 12
+    params = intent_lib.init_params(jax.random.PRNGKey(3), K, F, 8, np.zeros(F), np.ones(F))
+    path = tmp_path / "decoder.msgpack"
+    intent_lib.save_decoder(path, params, {"window": K, "features": feats})
+    with pytest.raises(GuidedogInputError, match="reference command"):
+        fc.controllers(fc.parse_args(["--residual", str(res), "--decoder", str(path)]))
+    env_cfg = EnvConfig()
+    env_cfg = dataclasses.replace(env_cfg, episode=dataclasses.replace(env_cfg.episode, reference_command=True))
+    base = policy_lib.load(base_policy)
+    ctrl = fc.decoder_maker(path, env_cfg, base, 2.0)("env")
+    assert isinstance(ctrl, DecoderCommandController) and ctrl.policy is base and ctrl.env == "env"
+    assert ctrl.gain == 2.0 and ctrl.window == K and ctrl.features == tuple(feats)
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(ctrl.intent_params), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_snapshots_and_their_follow_evaluation(smoke_runs, tmp_path):
     """train.snapshot_every=4 keeps the residual's final files at iterations 4 and 8 (the last one
     holds the final parameters); experiments/follow_checkpoints.py evaluates every snapshot, the
