@@ -26,7 +26,8 @@
 # 17.8 -> 7.3 MB, leaving the tracked tree at 46 MB; results since brought it to 55.5 MB, and
 # 65.65 MB in all went on 2026-12-24 (66.5 MB had been refused): keep tracked files + untracked
 # ones not ignored + .whl/ at or below that (count them with stat, apparent bytes; on 2026-12-25
-# two unread CPU fine-tune policies left the tree for it). pip installs the slimmed wheels as they are.
+# two unread CPU fine-tune policies left the tree for it, then an unread CPU residual's weights:
+# 54.5 MB tracked). pip installs the slimmed wheels as they are.
 # each wheel by name (an empty .whl/ stops at the first): a .whl/ refilled without one (trimesh was
 # left out once) would fail only at import, after the device call has started
 for w in mujoco-4 mujoco_core mujoco_mjx brax ml_collections jaxopt trimesh tensorboardx; do
