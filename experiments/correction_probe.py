@@ -126,9 +126,8 @@ def parse_args(argv=None):
         p.error("--population must be >= 4 and --episodes-per-candidate, --iterations, --episodes >= 1")
     if a.steps < 40:
         p.error("--steps must be >= 40 (the feedback begins after 1 s = 30 steps)")
-    for f in ("config.json", "residual.msgpack", "classifier.msgpack"):
-        if not (a.run / f).is_file():
-            p.error(f"--run: {a.run} has no {f} (a finished --stage residual run directory)")
+    if not (a.run / "config.json").is_file():  # only its env and base are read, not its weights
+        p.error(f"--run: {a.run} has no config.json (a --stage residual run directory)")
     return a
 
 
@@ -350,8 +349,6 @@ def plot(history, results, mean, png: Path) -> None:
 def main(argv=None) -> int:
     t0 = time.time()
     a = parse_args(argv)
-    from types import SimpleNamespace
-
     from mjx_guidedog import follow_eval, policy as policy_lib
     from mjx_guidedog.env import GuideDogEnv
     from mjx_guidedog.robot import JOINT_NAMES
@@ -359,7 +356,7 @@ def main(argv=None) -> int:
     import follow_compare
 
     machine, device = pt.machine_description(), pt.jax_description()
-    _, env_cfg, init = follow_compare.controllers(SimpleNamespace(finetune=None, residual=a.run, base=None, arm_tau=None))
+    env_cfg, init = follow_compare.residual_env(a.run)
     if a.source is not None and a.base is None and a.source.get("policy"):
         init = pt.REPO / a.source["policy"]  # the base the deltas were searched on
     try:

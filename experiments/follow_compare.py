@@ -87,7 +87,6 @@ def controllers(a):
     from mjx_guidedog import config as config_lib
     from mjx_guidedog import policy as policy_lib
     from mjx_guidedog.controllers import ClassifierHook, PolicyController
-    from mjx_guidedog.env import FINETUNE_PERTURB, ObsConfig, RewardConfig
     from mjx_guidedog.stages import finetune, residual
 
     makers, inits, envs = {}, {}, {}
@@ -110,14 +109,33 @@ def controllers(a):
                                  "the runs start from different pre-trained policies")
     init = next(iter(inits.values())) if a.base is None else str(a.base)
     base = policy_lib.load(init)
-    env = envs.get("residual", envs.get("finetune"))
-    tau = FINETUNE_PERTURB.feedback_arm_tau_s if a.arm_tau is None else a.arm_tau
-    env = dataclasses.replace(env, reward=RewardConfig(), obs=ObsConfig(classifier_input=a.finetune is not None),
-                              perturb=dataclasses.replace(env.perturb, feedback_arm_tau_s=tau))
+    env = compare_env(envs.get("residual", envs.get("finetune")), a.arm_tau, classifier_input=a.finetune is not None)
     first = {"pre-trained": lambda e: PolicyController(e, base)}
     if a.decoder is not None:
         first["decoder command"] = decoder_maker(a.decoder, env, base, gain)
     return {**first, **makers}, env, init
+
+
+def compare_env(env, arm_tau=None, classifier_input: bool = False):
+    """The env config every column is evaluated in: a run's env with the pre-training reward
+    weights (push returns comparable across stages), the person's arm filter `arm_tau` (s; None:
+    the fine-tuning presets') and the classifier slot in the observation only when a fine-tuned
+    policy, which reads it, is compared."""
+    from mjx_guidedog.env import FINETUNE_PERTURB, ObsConfig, RewardConfig
+
+    tau = FINETUNE_PERTURB.feedback_arm_tau_s if arm_tau is None else arm_tau
+    return dataclasses.replace(env, reward=RewardConfig(), obs=ObsConfig(classifier_input=classifier_input),
+                               perturb=dataclasses.replace(env.perturb, feedback_arm_tau_s=tau))
+
+
+def residual_env(run_dir: Path, arm_tau=None):
+    """(env config, base policy path) of a residual run directory as `--residual` evaluates it,
+    from its config.json alone (no weights read): for the probes that only borrow a run's env
+    (correction_probe.py, twist_symmetry.py)."""
+    from mjx_guidedog.stages import residual
+
+    cfg = residual.run_config(run_dir)
+    return compare_env(cfg.env, arm_tau), cfg.init
 
 
 def decoder_maker(path: Path, env_cfg, base, gain: float):

@@ -276,8 +276,6 @@ def write_profile(a, res: dict, follow_cfg, wall: float, machine: str, device: s
 def main(argv=None) -> int:
     t0 = time.time()
     a = parse_args(argv)
-    from types import SimpleNamespace
-
     import jax
 
     import correction_probe
@@ -287,7 +285,7 @@ def main(argv=None) -> int:
     from mjx_guidedog.env import GuideDogEnv
 
     machine, device = pt.machine_description(), pt.jax_description()
-    _, env_cfg, _ = follow_compare.controllers(SimpleNamespace(finetune=None, residual=a.run, base=None, arm_tau=None))
+    env_cfg, _ = follow_compare.residual_env(a.run)
     pol = policy_lib.load(a.policy)
     # unset, the anchoring is the one the base was trained with (a base trained with two anchors
     # per cycle would walk a different reference under one)
