@@ -28,8 +28,12 @@ pack() { (cd $RES && tar czf $OUT/results.tgz.part * && mv $OUT/results.tgz.part
 left() { echo $(( LIMIT - SECONDS > 25 ? LIMIT - SECONDS - 20 : 5 )); }  # s for the next step: 15 s to be killed after a TERM, 5 s to pack
 device_info > $RES/device.txt
 if [ -z "${EVAL_ONLY:-}" ]; then
+  # a training call starts a fresh run: a warm machine's earlier run in $RUN (another config, which
+  # the train CLI refuses, or a finished one of the same, which it would only resume) moves aside
+  # to $RUN.prev (on 2026-12-25 a refused call cost 177 s of device time re-evaluating the old one)
+  [ -e $RUN ] && rm -rf $RUN.prev && mv $RUN $RUN.prev && echo "moved the earlier $RUN to $RUN.prev" >> $RES/train.log
   timeout -k 15 $(left) python3 -m mjx_guidedog.train --stage pretrain --preset gpu --perturb $VARIANT --seed $SEED --workdir $RUN \
-    --set train.checkpoint_buffer=false --set train.max_wall_s=$WALL ${SET:-} > $RES/train.log 2>&1
+    --set train.checkpoint_buffer=false --set train.max_wall_s=$WALL ${SET:-} >> $RES/train.log 2>&1
   echo "train exit $? at ${SECONDS}s" >> $RES/train.log
 elif [ ! -f $RUN/policy.msgpack ]; then
   echo "EVAL_ONLY: $RUN has no policy.msgpack (a warm machine's finished run is needed)"; exit 2
