@@ -913,3 +913,14 @@ def test_summarize_follow_shows_the_correction_rows_only_where_recorded(tmp_path
     assert r.returncode == 0, r.stderr[-3000:]
     rows = {row[0]: row[1:] for row in _rows((new / "follow_summary.md").read_text())}
     assert "(net +0.125, 75% the commanded way)" in rows["pull_back"][1] and "commanded way)" not in rows["pull_back"][0]
+
+
+def test_device_scripts_parse():
+    """Every device-call script is valid bash (`bash -n`): they run only on the device machine,
+    where a syntax error is found after the machine's start and the wheels' install, at the cost
+    of device time."""
+    scripts = sorted((EXP / "gpu").glob("*.sh"))
+    assert len(scripts) >= 5, scripts
+    for path in scripts:
+        r = subprocess.run(["bash", "-n", str(path)], capture_output=True, text=True)
+        assert r.returncode == 0, f"{path.name}: {r.stderr}"
