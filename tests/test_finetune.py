@@ -879,11 +879,14 @@ def test_the_force_free_twin_has_the_same_episodes_without_the_force(base_policy
 @pytest.mark.parametrize("stage", ["residual", "finetune"])
 def test_the_stages_on_a_base_take_its_reference_anchoring(base_policy, tmp_path, stage):
     """A base trained with two re-anchorings per cycle and heading kept across them walks another
-    reference under the defaults, so --init carries its anchoring over; a --set still wins."""
+    reference under the defaults, so --init carries its anchoring over, and the way its speed
+    factors split into clip rate and stride (a stride-trained base falls on a faster clip);
+    a --set still wins."""
     from mjx_guidedog import train
 
     actor, norm, meta = checkpoint.load_policy(base_policy)
-    meta["env"]["episode"].update(anchors_per_cycle=2, hold_heading_max_rad=0.3, anchor_phase=0.25)
+    meta["env"]["episode"].update(anchors_per_cycle=2, hold_heading_max_rad=0.3, anchor_phase=0.25,
+                                  reference_stride_share=1.0)
     two = tmp_path / "anchors2.msgpack"
     checkpoint.save_policy(two, actor, norm, meta)
 
@@ -892,8 +895,10 @@ def test_the_stages_on_a_base_take_its_reference_anchoring(base_policy, tmp_path
         return cfg.env.episode
 
     ep = episode()
-    assert (ep.anchors_per_cycle, ep.hold_heading_max_rad, ep.anchor_phase) == (2, 0.3, 0.25)
-    ep = episode("--set", "env.episode.anchors_per_cycle=1", "--set", "env.episode.hold_heading_max_rad=0.0")
-    assert (ep.anchors_per_cycle, ep.hold_heading_max_rad, ep.anchor_phase) == (1, 0.0, 0.25)
+    assert (ep.anchors_per_cycle, ep.hold_heading_max_rad, ep.anchor_phase, ep.reference_stride_share) == (2, 0.3, 0.25, 1.0)
+    ep = episode("--set", "env.episode.anchors_per_cycle=1", "--set", "env.episode.hold_heading_max_rad=0.0",
+                 "--set", "env.episode.reference_stride_share=0.5")
+    assert (ep.anchors_per_cycle, ep.hold_heading_max_rad, ep.anchor_phase, ep.reference_stride_share) == (1, 0.0, 0.25, 0.5)
     _, cfg = train.resolve_config(train.build_parser().parse_args(["--stage", stage, "--init", str(base_policy)]))
-    assert cfg.env.episode.anchors_per_cycle == 1 and cfg.env.episode.hold_heading_max_rad == 0.0  # a default base
+    ep = cfg.env.episode  # a default base
+    assert ep.anchors_per_cycle == 1 and ep.hold_heading_max_rad == 0.0 and ep.reference_stride_share == 0.0

@@ -69,13 +69,18 @@ def load(path: str | Path) -> Pretrained:
 # results/pretrain_gpu_h200_mirror_yaw_anchors2/reference_speed_hold03/), so the stages on top
 # of it take these from the base unless a --set names them.
 REFERENCE_ANCHORING = ("anchor_phase", "anchors_per_cycle", "hold_heading_max_rad")
+# How a commanded speed factor reaches the base's reference (clip rate and stride): a base trained
+# with the stride scaled (reference_stride_share 1) falls in 39-100% of the episodes when its
+# speed-ups come through the clip's rate instead (experiments/results/pretrain_gpu_h100_stride_share/
+# reference_speed_clip_rate/), so a stage that commands it must split the factor the same way.
+REFERENCE_FROM_BASE = REFERENCE_ANCHORING + ("reference_stride_share",)
 
 
 def with_base_anchoring(env_cfg, init: str | Path):
-    """env_cfg with the base policy's (at `init`) REFERENCE_ANCHORING episode settings."""
+    """env_cfg with the base policy's (at `init`) REFERENCE_FROM_BASE episode settings."""
     base = policy_lib.load(init).env_config.episode
     return dataclasses.replace(env_cfg, episode=dataclasses.replace(
-        env_cfg.episode, **{k: getattr(base, k) for k in REFERENCE_ANCHORING}))
+        env_cfg.episode, **{k: getattr(base, k) for k in REFERENCE_FROM_BASE}))
 
 
 def _pad_rows(kernel, at: int, extra: int):
