@@ -924,3 +924,32 @@ def test_device_scripts_parse():
     for path in scripts:
         r = subprocess.run(["bash", "-n", str(path)], capture_output=True, text=True)
         assert r.returncode == 0, f"{path.name}: {r.stderr}"
+
+
+def test_force_floor_tiny(tmp_path):
+    """The env's hand model on an idealised straight-moving robot: one that keeps walking feels
+    the cap's force for the whole 4 s; matching the hand's speed change lowers it where the cap
+    leaves room (30 N); a follower allowed a wider speed range feels less; a bad flag is one line."""
+    out = tmp_path / "ff"
+    r = _script("force_floor.py", "--tiny", "--force-cap", "30", "--out-dir", out)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    res = json.loads((out / "force_floor.json").read_text())
+    rows = res["rows"]
+    assert len(rows) == 2 * (2 * 2 + 2 * 2 * 2)  # intents x (speed shares x delays + 2 loops x ranges x gains)
+
+    def force(**want):
+        (row,) = [x for x in rows if all(x[k] == v for k, v in want.items())]
+        return row["mean_force_n"]
+
+    for intent in ("pull_back", "push_forward"):
+        walking = force(follower="speed", intent=intent, share=0.0, delay_s=0.0)
+        assert 0.85 * 30 <= walking <= 30.0 + 1e-3, walking  # the hand runs away: the cap, nearly all along
+        assert force(follower="speed", intent=intent, share=1.0, delay_s=0.0) < 0.75 * walking
+        for kind, gain in (("admittance", 4.0), ("tracker", 1.0)):
+            assert force(follower=kind, intent=intent, dv_max=0.8, gain=gain) < force(follower=kind, intent=intent, dv_max=0.1, gain=gain)
+    assert all(abs(x["feedback_s"] - 4.0) < 0.05 for x in rows)  # 4 s of the intent, as in follow_eval
+    md = (out / "force_floor.md").read_text()
+    assert "Command: `python experiments/force_floor.py --tiny" in md and len(_rows(md)) == 3 * (1 + 4)
+    assert _png_ok(out / "force_floor.png")
+    bad = _script("force_floor.py", "--tiny", "--lag", "0", "--out-dir", tmp_path / "bad")
+    assert bad.returncode == 2 and bad.stderr.strip() == "error: --lag: 0 must be > 0" and not (tmp_path / "bad").exists()
