@@ -1,7 +1,7 @@
 """What must a follower do to cut the handle force? The hand model with an idealised robot.
 
     python experiments/force_floor.py [--force-cap 3] [--speed 0.85] [--lag 0.3] [--loop-delay 0.25]
-        [--out-dir DIR] [--tiny]
+        [--arm-tau 0.5] [--out-dir DIR] [--tiny]
 
 Every follow table measures the mean |F| at the handle over 4 s of one reactive intent, and at the
 3 N cap every controller so far, the oracle commands included, sits at the cap. This script asks
@@ -60,13 +60,16 @@ def parse_args(argv=None):
     p.add_argument("--force-cap", type=float, default=3.0, help="the hand's force cap (N), as the follow runs' 3 N")
     p.add_argument("--speed", type=float, default=0.85, help="the robot's walking speed at onset (m/s)")
     p.add_argument("--lag", type=float, default=0.3, help="time constant of the robot's speed (s)")
+    p.add_argument("--arm-tau", type=float, default=None,
+                   help="the person's arm filter (s, perturb.feedback_arm_tau_s; default the fine-tuning stages' 0.5, 0 = unfiltered)")
     p.add_argument("--loop-delay", type=float, default=None,
                    help="the admittance's and the tracker's reaction delay (s, in [0, 1.5]; default 0.25)")
     p.add_argument("--out-dir", type=Path, default=None)
     a = p.parse_args(argv)
     for flag, v, ok, need in (("--force-cap", a.force_cap, a.force_cap > 0, "> 0"), ("--speed", a.speed, a.speed >= 0, ">= 0"),
                               ("--lag", a.lag, a.lag > 0, "> 0"),
-                              ("--loop-delay", a.loop_delay, a.loop_delay is None or 0 <= a.loop_delay <= 1.5, "in [0, 1.5]")):
+                              ("--loop-delay", a.loop_delay, a.loop_delay is None or 0 <= a.loop_delay <= 1.5, "in [0, 1.5]"),
+                              ("--arm-tau", a.arm_tau, a.arm_tau is None or a.arm_tau >= 0, ">= 0")):
         if not ok:
             raise GuidedogInputError(flag, f"{v:g} must be {need}")
     for k, v in (TINY if a.tiny else FULL).items():
@@ -75,11 +78,12 @@ def parse_args(argv=None):
     return a
 
 
-def make_run(force_cap: float, speed: float, lag: float):
+def make_run(force_cap: float, speed: float, lag: float, arm_tau: float | None = None):
     """({intent id: jitted run(kind, share, delay, gain, dv_max)}, control step): each run gives
     (mean |F| (N) over the feedback's steps, the feedback's length (s)), vmapped over its five
     arrays; kind indexes FOLLOWERS, gain is the admittance's b (N s/m) or the tracker's K (1/s).
-    One perturber per intent (its feedback_intents, static), so the hand's change is the env's own."""
+    One perturber per intent (its feedback_intents, static), so the hand's change is the env's own;
+    arm_tau (s) replaces the fine-tuning stages' arm filter (None: theirs)."""
     import functools
 
     import jax
@@ -90,7 +94,7 @@ def make_run(force_cap: float, speed: float, lag: float):
 
     dt = EnvConfig().control.ctrl_dt
     steps = int(round((WALK_S + FEEDBACK_S) / dt))
-    cfg = FINETUNE_PERTURB
+    cfg = FINETUNE_PERTURB if arm_tau is None else dataclasses.replace(FINETUNE_PERTURB, feedback_arm_tau_s=arm_tau)
     hand_dv = (-cfg.feedback_slow_mps, cfg.feedback_fast_mps)  # per intent, along the walk (m/s)
     max_delay = int(round(1.5 / dt)) + 1  # history the delays read (control steps)
 
@@ -111,7 +115,8 @@ def make_run(force_cap: float, speed: float, lag: float):
             # what the delayed followers read: the force along the walk (N) and, for the tracker,
             # how far the hand is ahead of the (arm-filtered) handle (m)
             f_hist = jnp.roll(f_hist, 1).at[0].set(f[0])
-            gap_hist = jnp.roll(gap_hist, 1).at[0].set(jnp.where(fb.interval.active, fb.hand_pos[0] - fb.arm_pos[0], 0.0))
+            spring_end = fb.arm_pos[0] if cfg.feedback_arm_tau_s > 0 else x[0]  # what the spring pulls (static)
+            gap_hist = jnp.roll(gap_hist, 1).at[0].set(jnp.where(fb.interval.active, fb.hand_pos[0] - spring_end, 0.0))
             reacting = fb.interval.active & (fb.interval.elapsed >= d_steps)
             change = jnp.stack([share * hand_dv[intent],
                                 jnp.clip(f_hist[d_steps] / jnp.maximum(gain, 1e-6), -dv_max, dv_max),
@@ -208,14 +213,15 @@ def plot(rows, a, png: Path) -> None:
 def main(argv=None) -> int:
     a = parse_args(argv)
     t0 = time.time()
-    run, dt = make_run(a.force_cap, a.speed, a.lag)
+    run, dt = make_run(a.force_cap, a.speed, a.lag, a.arm_tau)
     rows = grid_rows(run, a)
     out = a.out_dir
     out.mkdir(parents=True, exist_ok=True)
     wall = time.time() - t0
     lines = ["# What a follower must do to cut the handle force (the hand model, an idealised robot)", "",
              *pt.run_header(pt.machine_description(), pt.jax_description(), wall),
-             f"The follow evaluation's reactive hand (fine-tuning settings, cap {a.force_cap:g} N) on a robot that moves "
+             f"The follow evaluation's reactive hand (fine-tuning settings, cap {a.force_cap:g} N"
+             + ("" if a.arm_tau is None else f", arm filter {a.arm_tau:g} s") + ") on a robot that moves "
              f"straight at {a.speed:g} m/s, its speed reaching a target with a {a.lag:g} s lag; 1 s walking, then 4 s of "
              f"one intent, control step {dt:g} s (experiments/force_floor.py).", "",
              *tables(rows, a), "", "![force floor](force_floor.png)", ""]
