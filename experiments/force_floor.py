@@ -209,6 +209,13 @@ def plot(rows, a, png: Path) -> None:
     save_figure(fig, png)
 
 
+def arm_tau_s(arm_tau: float | None) -> float:
+    """The person's arm filter a run used (s): the flag's, else the fine-tuning stages'."""
+    from mjx_guidedog.env import FINETUNE_PERTURB
+
+    return FINETUNE_PERTURB.feedback_arm_tau_s if arm_tau is None else arm_tau
+
+
 @cli_main
 def main(argv=None) -> int:
     a = parse_args(argv)
@@ -227,7 +234,8 @@ def main(argv=None) -> int:
              *tables(rows, a), "", "![force floor](force_floor.png)", ""]
     plot(rows, a, out / "force_floor.png")
     pt.write_atomic(out / "force_floor.json", json.dumps(
-        {"force_cap": a.force_cap, "speed": a.speed, "lag_s": a.lag, "dt": dt, "rows": rows}, indent=1) + "\n")
+        {"force_cap": a.force_cap, "speed": a.speed, "lag_s": a.lag, "loop_delay_s": a.loop_delay,
+         "arm_tau_s": arm_tau_s(a.arm_tau), "dt": dt, "rows": rows}, indent=1) + "\n")
     pt.write_atomic(out / "force_floor.md", "\n".join(lines))
     print(f"wrote {out / 'force_floor.md'} ({wall:.0f} s)")
     return 0
