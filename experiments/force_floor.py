@@ -79,9 +79,9 @@ def parse_args(argv=None):
 
 
 def make_run(force_cap: float, speed: float, lag: float, arm_tau: float | None = None):
-    """({intent id: jitted run(kind, share, delay, gain, dv_max)}, control step): each run gives
-    (mean |F| (N) over the feedback's steps, the feedback's length (s)), vmapped over its five
-    arrays; kind indexes FOLLOWERS, gain is the admittance's b (N s/m) or the tracker's K (1/s).
+    """({intent id: jitted run(kind, share, delay, gain, dv_max)}, control step (s), the arm filter
+    used (s)): each run gives (mean |F| (N) over the feedback's steps, the feedback's length (s)),
+    vmapped over its five arrays; kind indexes FOLLOWERS, gain is the admittance's b (N s/m) or the tracker's K (1/s).
     One perturber per intent (its feedback_intents, static), so the hand's change is the env's own;
     arm_tau (s) replaces the fine-tuning stages' arm filter (None: theirs)."""
     import functools
@@ -131,7 +131,7 @@ def make_run(force_cap: float, speed: float, lag: float, arm_tau: float | None =
         _, (fn, act) = jax.lax.scan(step, (ps, jnp.zeros(2), v0, hist, hist), None, length=steps)
         return jnp.sum(fn * act) / jnp.maximum(jnp.sum(act), 1), jnp.sum(act) * dt
 
-    return {i: jax.jit(jax.vmap(functools.partial(one, i))) for i in INTENTS.values()}, dt
+    return {i: jax.jit(jax.vmap(functools.partial(one, i))) for i in INTENTS.values()}, dt, cfg.feedback_arm_tau_s
 
 
 def grid_rows(run, a) -> list[dict]:
@@ -209,18 +209,11 @@ def plot(rows, a, png: Path) -> None:
     save_figure(fig, png)
 
 
-def arm_tau_s(arm_tau: float | None) -> float:
-    """The person's arm filter a run used (s): the flag's, else the fine-tuning stages'."""
-    from mjx_guidedog.env import FINETUNE_PERTURB
-
-    return FINETUNE_PERTURB.feedback_arm_tau_s if arm_tau is None else arm_tau
-
-
 @cli_main
 def main(argv=None) -> int:
     a = parse_args(argv)
     t0 = time.time()
-    run, dt = make_run(a.force_cap, a.speed, a.lag, a.arm_tau)
+    run, dt, arm_tau = make_run(a.force_cap, a.speed, a.lag, a.arm_tau)
     rows = grid_rows(run, a)
     out = a.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -235,7 +228,7 @@ def main(argv=None) -> int:
     plot(rows, a, out / "force_floor.png")
     pt.write_atomic(out / "force_floor.json", json.dumps(
         {"force_cap": a.force_cap, "speed": a.speed, "lag_s": a.lag, "loop_delay_s": a.loop_delay,
-         "arm_tau_s": arm_tau_s(a.arm_tau), "dt": dt, "rows": rows}, indent=1) + "\n")
+         "arm_tau_s": arm_tau, "dt": dt, "rows": rows}, indent=1) + "\n")
     pt.write_atomic(out / "force_floor.md", "\n".join(lines))
     print(f"wrote {out / 'force_floor.md'} ({wall:.0f} s)")
     return 0
