@@ -699,7 +699,40 @@ def test_the_arm_filter_goes_along_with_the_handle_sway():
     raw, arm = mean_force(0.0, 1.0), mean_force(0.5, 1.0)
     assert raw > 5.0 and arm < raw / 2
     assert mean_force(0.5, 0.0) < 0.05  # no sway, dv = 0: the hand walks with the handle
+    base["feedback_arm_relative"] = True  # the relative arm filters the sway just as well
+    assert mean_force(0.5, 1.0) < raw / 2 and mean_force(0.5, 0.0) < 0.05
     assert PerturbConfig(feedback_arm_tau_s=-0.1).validate() is not None
+
+
+@pytest.mark.parametrize("relative", [False, True])
+def test_the_relative_arm_leaves_no_force_on_a_robot_that_moves_with_the_hand(relative):
+    """A robot walking at 0.9 m/s that takes the hand's velocity (0.9 m/s + the intent's change
+    dv) at the onset: with the relative arm (feedback_arm_relative) it feels no force; with the
+    plain arm the handle's filter lags by a further dv x tau, so the spring pulls with
+    stiffness x |dv| x tau (60 N/m x 0.3-0.4 m/s x 0.5 s = 9-12 N) for as long as the intent lasts."""
+    from mjx_guidedog.env.config import PerturbConfig
+
+    dt, tau = 0.033, 0.5
+    cfg = PerturbConfig(mode="feedback", feedback_model="reactive", feedback_off_s=(1.0, 1.0), feedback_on_s=(3.0, 3.0),
+                        feedback_arm_tau_s=tau, feedback_arm_relative=relative)
+    p = perturbations.Perturber(cfg, dt, None, 0.0, np.zeros(3), [1])
+    pos, vel, yaw, h = jnp.zeros(2), jnp.array([0.9, 0.0]), jnp.asarray(0.0), jnp.asarray(0.26)
+    ps = p.init(jax.random.PRNGKey(0), jnp.zeros(12), h, pos, yaw, vel)
+    forces = []
+    for i in range(1, 120):  # 1 s walking, then ~3 s of one intent
+        if bool(ps.feedback.interval.active):
+            vel = ps.feedback.hand_vel  # from the onset on, the robot moves with the hand
+            forces.append(np.asarray(p.handle_force(ps, yaw, pos, vel)[:2]))
+        pos = pos + vel * dt
+        ps = p.step(ps, jax.random.PRNGKey(i), jnp.zeros(12), h, pos, vel, yaw)
+    dv = np.asarray(ps.feedback.hand_vel) - np.array([0.9, 0.0])
+    assert len(forces) > 60 and np.linalg.norm(dv) > 0.25
+    late = np.linalg.norm(np.mean(forces[-20:], axis=0))
+    if relative:
+        assert max(np.linalg.norm(f) for f in forces) < 0.02
+    else:  # toward the hand, along dv
+        assert late == pytest.approx(cfg.feedback_stiffness * np.linalg.norm(dv) * tau, rel=0.05)
+        assert np.dot(np.mean(forces[-20:], axis=0), dv) > 0
 
 
 def test_reference_range_curriculum_grows_from_the_clip_to_the_ranges():

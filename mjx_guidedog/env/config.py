@@ -258,6 +258,12 @@ class PerturbConfig:
     # all against 19.3 N with one, on the walking H100 policy at a 30 N cap; with 0.5 s, 6.0 vs
     # 10.4 N (experiments/results/feedback_tolerance/{unfiltered/,}). 0 = off, exactly unfiltered.
     feedback_arm_tau_s: float = 0.0
+    # With the arm: true = the filter acts on the hand's motion relative to the handle (both sides
+    # filtered alike), so a robot that moves with the hand from the onset feels no force. false (the
+    # model of every result before 2026-12-25) filters the handle alone: its lag grows with the
+    # robot's speed, so a robot that matches the hand's speed change dv exactly is still pulled by
+    # stiffness x dv x tau (9-12 N with the fine-tuning settings) for as long as the intent lasts.
+    feedback_arm_relative: bool = False
     # Force-cap curriculum (reactive model): the cap grows linearly from feedback_cap_start_n to
     # feedback_force_n[1] N over feedback_cap_env_steps env steps in all (0 = off: the full cap from
     # the start). Why: a pre-trained walker falls within 4 s in 37% of episodes at a 5 N cap but

@@ -80,6 +80,10 @@ class FeedbackState:
     arm_vel: jax.Array  # (2,) handle velocity: the filtered position's rate (m/s)
     arm_robot_vel: jax.Array  # (2, 2) trunk velocity after the first and the second stage (m/s)
     arm_heading: jax.Array  # (2, 2) cos, sin of the heading (filtered as a vector), both stages
+    # feedback_arm_relative: the hand's own motion through the same filter (world x, y, m; m/s),
+    # what the spring-damper pulls instead of hand_pos / hand_vel; unused otherwise
+    arm_hand: jax.Array  # (2,)
+    arm_hand_vel: jax.Array  # (2,)
 
 
 @flax.struct.dataclass
@@ -162,7 +166,8 @@ class Perturber:
                                    arm_robot_vel=jnp.zeros((2, 2)) if velocity_xy is None else
                                    jnp.stack([velocity_xy, velocity_xy]),
                                    arm_heading=jnp.tile(jnp.array([1.0, 0.0]) if yaw is None else
-                                                        jnp.stack([jnp.cos(yaw), jnp.sin(yaw)]), (2, 1))),
+                                                        jnp.stack([jnp.cos(yaw), jnp.sin(yaw)]), (2, 1)),
+                                   arm_hand=jnp.zeros(2), arm_hand_vel=jnp.zeros(2)),
         )
 
     def step(self, ps: PerturbState, key, torque: jax.Array, height: jax.Array, handle_xy=None,
@@ -204,18 +209,19 @@ class Perturber:
                                                    maxval=c.feedback_force_n[1]), fb.magnitude)
         tracking = ~fb.interval.active
         hand_pos, hand_vel, ref_vel, ref_yaw = fb.hand_pos, fb.hand_vel, fb.ref_velocity, fb.ref_yaw
-        arm = dict(arm_pos=fb.arm_pos, arm_vel=fb.arm_vel, arm_robot_vel=fb.arm_robot_vel, arm_heading=fb.arm_heading)
+        arm = dict(arm_pos=fb.arm_pos, arm_vel=fb.arm_vel, arm_robot_vel=fb.arm_robot_vel, arm_heading=fb.arm_heading,
+                   arm_hand=fb.arm_hand, arm_hand_vel=fb.arm_hand_vel)
+        alpha = dt / (c.feedback_arm_tau_s + dt)
         if self.reactive and c.feedback_arm_tau_s > 0:
             # the arm low-passes what the hand sees: the handle's position (and its rate), the
             # trunk's velocity and heading; the intent below starts from these
-            alpha = dt / (c.feedback_arm_tau_s + dt)
 
             def two_stages(prev, x):
                 s1 = prev[0] + alpha * (x - prev[0])
                 return jnp.stack([s1, prev[1] + alpha * (s1 - prev[1])])
 
             pos = fb.arm_pos + alpha * (handle_xy - fb.arm_pos)
-            arm = dict(arm_pos=pos, arm_vel=(pos - fb.arm_pos) / dt, arm_robot_vel=two_stages(fb.arm_robot_vel, velocity_xy),
+            arm.update(arm_pos=pos, arm_vel=(pos - fb.arm_pos) / dt, arm_robot_vel=two_stages(fb.arm_robot_vel, velocity_xy),
                        arm_heading=two_stages(fb.arm_heading, jnp.stack([jnp.cos(yaw), jnp.sin(yaw)])))
             handle_xy, velocity_xy = pos, arm["arm_robot_vel"][1]
             yaw = jnp.arctan2(arm["arm_heading"][1, 1], arm["arm_heading"][1, 0])
@@ -229,7 +235,21 @@ class Perturber:
             ref_vel = jnp.where(tracking, velocity_xy, ref_vel)
             ref_yaw = jnp.where(tracking, yaw, ref_yaw)
             hand_vel = jnp.where(fstart, cmd, hand_vel)
-            hand_pos = jnp.where(fstart, handle_xy, jnp.where(fiv.active, hand_pos + hand_vel * dt, handle_xy))
+            if c.feedback_arm_relative and c.feedback_arm_tau_s > 0:
+                # the hand sets off where the handle is without the filter's lag (the filtered
+                # handle + tau x the pace), and what the spring pulls is the hand's own motion
+                # through the same filter, started as if it had walked at that pace: a robot that
+                # moves with the hand from the onset then feels no force, where the plain arm
+                # leaves a hand that speeds up by dv a further dv x tau ahead of the handle (12 N
+                # at 0.4 m/s, 60 N/m, 0.5 s) however well the robot follows
+                # (experiments/results/force_floor/)
+                unlagged = handle_xy + c.feedback_arm_tau_s * velocity_xy
+                hand_pos = jnp.where(fiv.active & ~fstart, hand_pos + hand_vel * dt, unlagged)
+                held = fiv.active & ~fstart
+                fh = jnp.where(held, fb.arm_hand + alpha * (hand_pos - fb.arm_hand), handle_xy)
+                arm.update(arm_hand=fh, arm_hand_vel=jnp.where(held, (fh - fb.arm_hand) / dt, velocity_xy))
+            else:
+                hand_pos = jnp.where(fstart, handle_xy, jnp.where(fiv.active, hand_pos + hand_vel * dt, handle_xy))
         feedback = FeedbackState(fiv, intent=intent.astype(jnp.int32), magnitude=magn,
                                  ref_torque=jnp.where(tracking, torque, fb.ref_torque),
                                  ref_height=jnp.where(tracking, height, fb.ref_height),
@@ -252,9 +272,12 @@ class Perturber:
             fb = ps.feedback
             if self.reactive:
                 c = self.cfg
+                hand_xy, hand_vel_xy = fb.hand_pos, fb.hand_vel
                 if c.feedback_arm_tau_s > 0:  # the arm goes along with the handle's sway
                     handle_xy, handle_vel_xy = fb.arm_pos, fb.arm_vel
-                fxy = c.feedback_stiffness * (fb.hand_pos - handle_xy) + c.feedback_damping * (fb.hand_vel - handle_vel_xy)
+                    if c.feedback_arm_relative:  # and with the hand's own motion, so only their difference pulls
+                        hand_xy, hand_vel_xy = fb.arm_hand, fb.arm_hand_vel
+                fxy = c.feedback_stiffness * (hand_xy - handle_xy) + c.feedback_damping * (hand_vel_xy - handle_vel_xy)
                 n = jnp.linalg.norm(fxy)
                 cap_n = c.feedback_force_n[1] if cap is None else cap
                 fxy = fxy * jnp.minimum(1.0, cap_n / jnp.maximum(n, 1e-6))
