@@ -1,7 +1,7 @@
 """What must a follower do to cut the handle force? The hand model with an idealised robot.
 
     python experiments/force_floor.py [--force-cap 3] [--speed 0.85] [--lag 0.3] [--loop-delay 0.25]
-        [--arm-tau 0.5] [--out-dir DIR] [--tiny]
+        [--arm-tau 0.5] [--arm-relative] [--stiffness 60] [--damping 30] [--out-dir DIR] [--tiny]
 
 Every follow table measures the mean |F| at the handle over 4 s of one reactive intent, and at the
 3 N cap every controller so far, the oracle commands included, sits at the cap. This script asks
@@ -62,6 +62,12 @@ def parse_args(argv=None):
     p.add_argument("--lag", type=float, default=0.3, help="time constant of the robot's speed (s)")
     p.add_argument("--arm-tau", type=float, default=None,
                    help="the person's arm filter (s, perturb.feedback_arm_tau_s; default the fine-tuning stages' 0.5, 0 = unfiltered)")
+    p.add_argument("--stiffness", type=float, default=None,
+                   help="the hand's spring (N/m, perturb.feedback_stiffness; default the fine-tuning stages' 60)")
+    p.add_argument("--damping", type=float, default=None,
+                   help="the hand's damper (N s/m, perturb.feedback_damping; default the fine-tuning stages' 30)")
+    p.add_argument("--arm-relative", action="store_true",
+                   help="the arm filters the hand's motion relative to the handle (perturb.feedback_arm_relative)")
     p.add_argument("--loop-delay", type=float, default=None,
                    help="the admittance's and the tracker's reaction delay (s, in [0, 1.5]; default 0.25)")
     p.add_argument("--out-dir", type=Path, default=None)
@@ -69,7 +75,9 @@ def parse_args(argv=None):
     for flag, v, ok, need in (("--force-cap", a.force_cap, a.force_cap > 0, "> 0"), ("--speed", a.speed, a.speed >= 0, ">= 0"),
                               ("--lag", a.lag, a.lag > 0, "> 0"),
                               ("--loop-delay", a.loop_delay, a.loop_delay is None or 0 <= a.loop_delay <= 1.5, "in [0, 1.5]"),
-                              ("--arm-tau", a.arm_tau, a.arm_tau is None or a.arm_tau >= 0, ">= 0")):
+                              ("--arm-tau", a.arm_tau, a.arm_tau is None or a.arm_tau >= 0, ">= 0"),
+                              ("--stiffness", a.stiffness, a.stiffness is None or a.stiffness >= 0, ">= 0"),
+                              ("--damping", a.damping, a.damping is None or a.damping >= 0, ">= 0")):
         if not ok:
             raise GuidedogInputError(flag, f"{v:g} must be {need}")
     for k, v in (TINY if a.tiny else FULL).items():
@@ -78,12 +86,14 @@ def parse_args(argv=None):
     return a
 
 
-def make_run(force_cap: float, speed: float, lag: float, arm_tau: float | None = None):
+def make_run(force_cap: float, speed: float, lag: float, arm_tau: float | None = None, arm_relative: bool = False,
+             stiffness: float | None = None, damping: float | None = None):
     """({intent id: jitted run(kind, share, delay, gain, dv_max)}, control step (s), the arm filter
     used (s)): each run gives (mean |F| (N) over the feedback's steps, the feedback's length (s)),
     vmapped over its five arrays; kind indexes FOLLOWERS, gain is the admittance's b (N s/m) or the tracker's K (1/s).
     One perturber per intent (its feedback_intents, static), so the hand's change is the env's own;
-    arm_tau (s) replaces the fine-tuning stages' arm filter (None: theirs)."""
+    arm_tau (s) replaces the fine-tuning stages' arm filter (None: theirs); arm_relative sets
+    perturb.feedback_arm_relative; stiffness (N/m) / damping (N s/m) replace the hand's (None: theirs)."""
     import functools
 
     import jax
@@ -94,7 +104,9 @@ def make_run(force_cap: float, speed: float, lag: float, arm_tau: float | None =
 
     dt = EnvConfig().control.ctrl_dt
     steps = int(round((WALK_S + FEEDBACK_S) / dt))
-    cfg = FINETUNE_PERTURB if arm_tau is None else dataclasses.replace(FINETUNE_PERTURB, feedback_arm_tau_s=arm_tau)
+    given = dict(feedback_arm_tau_s=arm_tau, feedback_stiffness=stiffness, feedback_damping=damping)
+    cfg = dataclasses.replace(FINETUNE_PERTURB, feedback_arm_relative=arm_relative,
+                              **{k: v for k, v in given.items() if v is not None})
     hand_dv = (-cfg.feedback_slow_mps, cfg.feedback_fast_mps)  # per intent, along the walk (m/s)
     max_delay = int(round(1.5 / dt)) + 1  # history the delays read (control steps)
 
@@ -115,8 +127,10 @@ def make_run(force_cap: float, speed: float, lag: float, arm_tau: float | None =
             # what the delayed followers read: the force along the walk (N) and, for the tracker,
             # how far the hand is ahead of the (arm-filtered) handle (m)
             f_hist = jnp.roll(f_hist, 1).at[0].set(f[0])
-            spring_end = fb.arm_pos[0] if cfg.feedback_arm_tau_s > 0 else x[0]  # what the spring pulls (static)
-            gap_hist = jnp.roll(gap_hist, 1).at[0].set(jnp.where(fb.interval.active, fb.hand_pos[0] - spring_end, 0.0))
+            filtered, relative = cfg.feedback_arm_tau_s > 0, cfg.feedback_arm_tau_s > 0 and cfg.feedback_arm_relative
+            spring_end = fb.arm_pos[0] if filtered else x[0]  # what the spring pulls (static)
+            hand_end = fb.arm_hand[0] if relative else fb.hand_pos[0]  # ... and what it pulls toward
+            gap_hist = jnp.roll(gap_hist, 1).at[0].set(jnp.where(fb.interval.active, hand_end - spring_end, 0.0))
             reacting = fb.interval.active & (fb.interval.elapsed >= d_steps)
             change = jnp.stack([share * hand_dv[intent],
                                 jnp.clip(f_hist[d_steps] / jnp.maximum(gain, 1e-6), -dv_max, dv_max),
@@ -131,7 +145,7 @@ def make_run(force_cap: float, speed: float, lag: float, arm_tau: float | None =
         _, (fn, act) = jax.lax.scan(step, (ps, jnp.zeros(2), v0, hist, hist), None, length=steps)
         return jnp.sum(fn * act) / jnp.maximum(jnp.sum(act), 1), jnp.sum(act) * dt
 
-    return {i: jax.jit(jax.vmap(functools.partial(one, i))) for i in INTENTS.values()}, dt, cfg.feedback_arm_tau_s
+    return {i: jax.jit(jax.vmap(functools.partial(one, i))) for i in INTENTS.values()}, dt, cfg
 
 
 def grid_rows(run, a) -> list[dict]:
@@ -213,7 +227,7 @@ def plot(rows, a, png: Path) -> None:
 def main(argv=None) -> int:
     a = parse_args(argv)
     t0 = time.time()
-    run, dt, arm_tau = make_run(a.force_cap, a.speed, a.lag, a.arm_tau)
+    run, dt, hand = make_run(a.force_cap, a.speed, a.lag, a.arm_tau, a.arm_relative, a.stiffness, a.damping)
     rows = grid_rows(run, a)
     out = a.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -221,14 +235,17 @@ def main(argv=None) -> int:
     lines = ["# What a follower must do to cut the handle force (the hand model, an idealised robot)", "",
              *pt.run_header(pt.machine_description(), pt.jax_description(), wall),
              f"The follow evaluation's reactive hand (fine-tuning settings, cap {a.force_cap:g} N"
-             + ("" if a.arm_tau is None else f", arm filter {a.arm_tau:g} s") + ") on a robot that moves "
+             + ("" if a.arm_tau is None else f", arm filter {a.arm_tau:g} s")
+             + (", the arm relative (perturb.feedback_arm_relative)" if a.arm_relative else "")
+             + f", {hand.feedback_stiffness:g} N/m, {hand.feedback_damping:g} N s/m) on a robot that moves "
              f"straight at {a.speed:g} m/s, its speed reaching a target with a {a.lag:g} s lag; 1 s walking, then 4 s of "
              f"one intent, control step {dt:g} s (experiments/force_floor.py).", "",
              *tables(rows, a), "", "![force floor](force_floor.png)", ""]
     plot(rows, a, out / "force_floor.png")
     pt.write_atomic(out / "force_floor.json", json.dumps(
         {"force_cap": a.force_cap, "speed": a.speed, "lag_s": a.lag, "loop_delay_s": a.loop_delay,
-         "arm_tau_s": arm_tau, "dt": dt, "rows": rows}, indent=1) + "\n")
+         "arm_tau_s": hand.feedback_arm_tau_s, "arm_relative": a.arm_relative, "stiffness": hand.feedback_stiffness,
+         "damping": hand.feedback_damping, "dt": dt, "rows": rows}, indent=1) + "\n")
     pt.write_atomic(out / "force_floor.md", "\n".join(lines))
     print(f"wrote {out / 'force_floor.md'} ({wall:.0f} s)")
     return 0

@@ -953,3 +953,14 @@ def test_force_floor_tiny(tmp_path):
     assert _png_ok(out / "force_floor.png")
     bad = _script("force_floor.py", "--tiny", "--lag", "0", "--out-dir", tmp_path / "bad")
     assert bad.returncode == 2 and bad.stderr.strip() == "error: --lag: 0 must be > 0" and not (tmp_path / "bad").exists()
+    # the relative arm with the hand's force law scaled by 0.1 (6 N/m, 3 N s/m): no lag of the
+    # plain arm's dv x tau left, so matching the hand's speed change at once cuts far more
+    r = _script("force_floor.py", "--tiny", "--force-cap", "30", "--arm-relative", "--stiffness", "6", "--damping", "3",
+                "--out-dir", tmp_path / "rel")
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    rel = json.loads((tmp_path / "rel" / "force_floor.json").read_text())
+    assert rel["arm_relative"] is True and (rel["stiffness"], rel["damping"]) == (6.0, 3.0) and res["arm_relative"] is False
+    for intent in ("pull_back", "push_forward"):
+        (matched,) = [x["mean_force_n"] for x in rel["rows"]
+                      if (x["follower"], x["intent"], x["share"], x["delay_s"]) == ("speed", intent, 1.0, 0.0)]
+        assert matched < 0.5 * force(follower="speed", intent=intent, share=1.0, delay_s=0.0) * 0.1, matched
