@@ -2,7 +2,7 @@
 under the same follow and push evaluation.
 
     python experiments/follow_compare.py [--finetune RUN] [--residual RUN] [--base POLICY]
-        [--decoder FILE] [--episodes 100] [--arm-tau S] [--seed 0] [--out-dir DIR]
+        [--decoder FILE] [--episodes 100] [--arm-tau S] [--perturb-set KEY=VALUE ...] [--seed 0] [--out-dir DIR]
 
 RUN: a finished run directory of `--stage finetune` (config.json, policy.msgpack; its classifier is
 read from the config's path) or `--stage residual` (config.json, residual.msgpack and the jointly
@@ -26,7 +26,9 @@ Each controller goes through the same episodes
 The env is the residual run's (else the fine-tune run's) with the fine-tuning stages' perturbation
 (the person's arm filter `--arm-tau`, default the presets' 0.5 s: runs trained before the arm
 model are evaluated under it too) and the classifier slot in the observation when a fine-tuned
-policy is compared (the other two read the first 160 entries). The issue's target is checked on
+policy is compared (the other two read the first 160 entries). --perturb-set KEY=VALUE (repeatable)
+sets a field of that env's perturbation config, after --arm-tau: another person for every column,
+e.g. feedback_arm_relative=true feedback_stiffness=6 feedback_damping=3. The issue's target is checked on
 the residual: mean feedback force <= 50% of the pre-trained one, the commanded way in >= 90% of
 the episodes, >= 90% of the pre-trained push return.
 
@@ -62,6 +64,8 @@ def parse_args(argv=None):
                    help="an intent decoder file (experiments/intent_decoder.py): adds the base + its command alone")
     p.add_argument("--episodes", type=int, default=100, help="feedback episodes and push episodes per controller")
     p.add_argument("--arm-tau", type=float, default=None, help="perturb.feedback_arm_tau_s (s; default the presets')")
+    p.add_argument("--perturb-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a field of the evaluation env's PerturbConfig (repeatable), e.g. feedback_arm_relative=true")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=pt.HERE / "results" / "follow_compare")
     a = p.parse_args(argv)
@@ -109,23 +113,26 @@ def controllers(a):
                                  "the runs start from different pre-trained policies")
     init = next(iter(inits.values())) if a.base is None else str(a.base)
     base = policy_lib.load(init)
-    env = compare_env(envs.get("residual", envs.get("finetune")), a.arm_tau, classifier_input=a.finetune is not None)
+    env = compare_env(envs.get("residual", envs.get("finetune")), a.arm_tau, classifier_input=a.finetune is not None,
+                      perturb_set=a.perturb_set)
     first = {"pre-trained": lambda e: PolicyController(e, base)}
     if a.decoder is not None:
         first["decoder command"] = decoder_maker(a.decoder, env, base, gain)
     return {**first, **makers}, env, init
 
 
-def compare_env(env, arm_tau=None, classifier_input: bool = False):
+def compare_env(env, arm_tau=None, classifier_input: bool = False, perturb_set=()):
     """The env config every column is evaluated in: a run's env with the pre-training reward
     weights (push returns comparable across stages), the person's arm filter `arm_tau` (s; None:
-    the fine-tuning presets') and the classifier slot in the observation only when a fine-tuned
-    policy, which reads it, is compared."""
+    the fine-tuning presets'), then the `perturb_set` assignments ('key=value' strings of
+    PerturbConfig fields, checked as --perturb-set) and the classifier slot in the observation
+    only when a fine-tuned policy, which reads it, is compared."""
+    from mjx_guidedog import config as config_lib
     from mjx_guidedog.env import FINETUNE_PERTURB, ObsConfig, RewardConfig
 
     tau = FINETUNE_PERTURB.feedback_arm_tau_s if arm_tau is None else arm_tau
-    return dataclasses.replace(env, reward=RewardConfig(), obs=ObsConfig(classifier_input=classifier_input),
-                               perturb=dataclasses.replace(env.perturb, feedback_arm_tau_s=tau))
+    perturb = config_lib.override(dataclasses.replace(env.perturb, feedback_arm_tau_s=tau), perturb_set, "--perturb-set")
+    return dataclasses.replace(env, reward=RewardConfig(), obs=ObsConfig(classifier_input=classifier_input), perturb=perturb)
 
 
 def residual_env(run_dir: Path, arm_tau=None):
@@ -225,7 +232,8 @@ def main(argv=None) -> int:
     runs = ", ".join(f"{k} `{pt.repo_path(v)}`" for k, v in (("fine-tune", a.finetune), ("residual", a.residual)) if v)
     lines = [f"# {title}", "", f"Command: `{pt.command_line()}`", "", f"{header} Wall time: {wall:.0f} s.", "",
              f"Pre-trained policy `{init}`; runs: {runs}. {a.episodes} feedback episodes (1 s walking, then 4 s of one "
-             f"reactive intent; the person's arm filter {env_cfg.perturb.feedback_arm_tau_s} s) and {a.episodes} "
+             f"reactive intent; the person's arm filter {env_cfg.perturb.feedback_arm_tau_s} s"
+             + "".join(f", {kv}" for kv in a.perturb_set) + f") and {a.episodes} "
              "random-push episodes of 600 steps per controller, DR off, deterministic, the same seed for each; push "
              "returns with the pre-training reward weights (experiments/follow_compare.py).", ""]
     lines += sf.tables(res, names)
@@ -236,7 +244,8 @@ def main(argv=None) -> int:
     pt.write_atomic(a.out_dir / "follow_compare.md", "\n".join(lines))
     pt.write_atomic(a.out_dir / "follow_compare.json", json.dumps(
         {"command": pt.command_line(), "wall_s": wall, "device": jax.devices()[0].device_kind, "init": init,
-         "arm_tau_s": env_cfg.perturb.feedback_arm_tau_s, "episodes": a.episodes, "results": res}, indent=2))
+         "arm_tau_s": env_cfg.perturb.feedback_arm_tau_s, "perturb_set": a.perturb_set, "episodes": a.episodes,
+         "results": res}, indent=2))
     print(f"wrote {a.out_dir / 'follow_compare.md'} ({wall:.0f} s)")
     return 0
 

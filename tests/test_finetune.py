@@ -731,6 +731,16 @@ def test_follow_scripts_read_a_moved_run_base_from_the_base_flag(smoke_runs, bas
     ctrl = makers["residual"](GuideDogEnv(env_cfg, num_envs=1))
     want = jax.tree_util.tree_leaves(policy_lib.load(base_policy).params)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(ctrl.base_actor), want, strict=True))
+    # --perturb-set: another person for every column, checked as the flag's
+    from mjx_guidedog.errors import GuidedogInputError
+
+    args = ["--residual", str(moved), "--base", str(base_policy), "--perturb-set", "feedback_arm_relative=true",
+            "--perturb-set", "feedback_stiffness=6"]
+    _, other_env, _ = fc.controllers(fc.parse_args(args))
+    assert (other_env.perturb.feedback_arm_relative, other_env.perturb.feedback_stiffness) == (True, 6.0)
+    assert other_env.perturb.feedback_arm_tau_s == 0.5 and not env_cfg.perturb.feedback_arm_relative
+    with pytest.raises(GuidedogInputError, match="--perturb-set.*feedback_stifness"):
+        fc.controllers(fc.parse_args(args[:4] + ["--perturb-set", "feedback_stifness=6"]))
 
 
 def test_follow_compare_decoder_column(smoke_runs, base_policy, tmp_path):
