@@ -569,6 +569,45 @@ def test_reference_command_equals_the_fixed_rate_reference():
     assert EpisodeConfig(reference_command=True, reference_rate=(1.1, 1.2)).validate() is not None
 
 
+def test_hold_progress_keeps_the_reference_lead_along_its_heading_up_to_its_bound():
+    """episode.hold_progress_max_m: at the re-anchoring the reference keeps up to the bound of its
+    lead on the robot along the reference heading, and still snaps onto the robot sideways; 0 (the
+    default) snaps it onto the robot. The robot is moved 0.2 m back and 0.1 m sideways before the wrap."""
+    import dataclasses
+
+    from mjx_guidedog import config as config_lib
+    from mjx_guidedog.env import EnvConfig, EpisodeConfig, GuideDogEnv
+    from mjx_guidedog.errors import GuidedogInputError
+
+    for hold in (0.0, 0.05, 0.5):
+        env = GuideDogEnv(EnvConfig(episode=dataclasses.replace(EpisodeConfig(), hold_progress_max_m=hold)))
+        step = jax.jit(env.step)
+        s = jax.jit(lambda k: env.reset(k, start_phase=0.0))(jax.random.PRNGKey(0))
+        q = s.pipeline_state.qpos
+        s = s.replace(pipeline_state=s.pipeline_state.replace(qpos=q.at[0].add(-0.2).at[1].add(0.1)))
+        for _ in range(40):
+            ex = s.info["env"]
+            s = step(s, _replay_action(env, s))
+            assert not float(s.done)
+            if int(s.info["env"].anchor.cycle) > int(ex.anchor.cycle):
+                break
+        else:
+            pytest.fail("no cycle wrap in 40 steps")
+        new = s.info["env"]
+        t = env.clip_time(new, s.info["steps"])
+        before, after = env.reference(ex, t), env.reference(new, t)
+        robot = np.asarray(s.pipeline_state.qpos[:2])
+        yaw = float(Q.yaw(before.root_quat))
+        along, side = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+        lead = float(np.dot(np.asarray(before.root_pos[:2]) - robot, along))
+        assert lead > 0.15  # the reference is well ahead of the robot that was moved back
+        kept = np.asarray(after.root_pos[:2]) - robot
+        assert float(np.dot(kept, along)) == pytest.approx(min(lead, hold), abs=1e-4), hold
+        assert float(np.dot(kept, side)) == pytest.approx(0.0, abs=1e-4)
+    with pytest.raises(GuidedogInputError, match="hold_progress_max_m must be in"):
+        config_lib.override(EnvConfig(), ["episode.hold_progress_max_m=0.6"])
+
+
 @pytest.mark.parametrize("yaw_rate", [0.0, 0.3])
 def test_hold_heading_keeps_the_reference_heading_error_up_to_its_bound(yaw_rate):
     """episode.hold_heading_max_rad: at the cycle wrap x, y re-anchor to the robot and the heading

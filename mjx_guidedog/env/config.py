@@ -174,6 +174,15 @@ class EpisodeConfig:
     # with 0.2 rad (experiments/results/hold_heading/). Position always re-anchors (an along-track
     # error would end the episode at max_root_pos_error within seconds).
     hold_heading_max_rad: float = 0.0
+    # Along-track progress carried across each re-anchoring (m): the reference keeps up to this
+    # much of how far it is ahead of (or behind) the robot along its heading, instead of starting
+    # again from the robot. With 0 (as every result before 2026-12-25) the re-anchoring forgives any
+    # speed error each anchor period (0.31 s with 2 per cycle), so the only pull toward the
+    # reference's speed is the root-velocity term (0.1 x exp(-2 e)): a base trained over speed
+    # factors 0.6-1.2 walks 0.67-0.86 m/s whatever its reference (experiments/results/
+    # pretrain_gpu_h100_stride_share/). > 0 lets a lag grow to this bound, which shows in the
+    # observation's future frames and costs root-pose reward. Lateral error still re-anchors.
+    hold_progress_max_m: float = 0.0
     max_root_pos_error: float = 1.0  # m
     max_root_rot_error: float = 1.5707963  # rad (pi/2)
     joint_limit_margin: float = 0.02  # rad beyond the limit ends the episode
@@ -204,6 +213,9 @@ class EpisodeConfig:
             return "episode.reference_range_env_steps must be >= 0"
         if not 0.0 <= self.hold_heading_max_rad <= math.pi:
             return "episode.hold_heading_max_rad must be in [0, pi] rad (pi keeps the whole heading error)"
+        if not 0.0 <= self.hold_progress_max_m <= 0.5 * self.max_root_pos_error:
+            return ("episode.hold_progress_max_m must be in [0, max_root_pos_error / 2] m (a larger lag would end "
+                    "the episode at the root position error)")
         if self.reference_command and not (self.reference_rate[0] <= 1.0 <= self.reference_rate[1]
                                            and self.reference_yaw_rate[0] <= 0.0 <= self.reference_yaw_rate[1]):
             return "episode.reference_command needs reference_rate around 1 and reference_yaw_rate around 0"

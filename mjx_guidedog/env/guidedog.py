@@ -20,7 +20,8 @@ Design choices (see README "Environment"):
 - The 0.3 s warm-up on the default pose (FT) is simulated once, in C MuJoCo at construction, on the
   nominal model; every episode starts from that settled state, so a reset costs no physics.
 - The reference is re-anchored (x, y and heading) to the robot at reset and at each cycle wrap;
-  episode.hold_heading_max_rad keeps up to that much of its heading error at the wrap.
+  episode.hold_heading_max_rad keeps up to that much of its heading error at the wrap, and
+  episode.hold_progress_max_m up to that much of its lead along the heading.
 - Non-foot ground contact is detected geometrically (feet-only collisions): a trunk-box corner or
   a knee below its clearance height.
 """
@@ -497,6 +498,12 @@ class GuideDogEnv(Env):
         t_clip = self.clip_time(ex, steps)
         cycle = self._anchor_cycle(t_clip)
         new_anchor = self._anchor(qpos, t_clip)
+        ahead = self.cfg.episode.hold_progress_max_m
+        if ahead > 0:  # static: keep up to `ahead` m of the reference's lead along its heading (config)
+            old = self.reference(ex, t_clip)
+            along = jnp.stack([jnp.cos(Q.yaw(old.root_quat)), jnp.sin(Q.yaw(old.root_quat))])
+            lead = jnp.dot(old.root_pos[:2] - qpos[0:2], along)
+            new_anchor = new_anchor.replace(robot_xy=new_anchor.robot_xy + jnp.clip(lead, -ahead, ahead) * along)
         hold = self.cfg.episode.hold_heading_max_rad
         if hold > 0:  # static: keep up to `hold` rad of the heading error (config)
             err = self._heading(ex, t_clip) - new_anchor.dyaw

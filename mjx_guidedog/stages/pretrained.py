@@ -68,7 +68,7 @@ def load(path: str | Path) -> Pretrained:
 # (turning on command -+0.07 rad/s instead of -0.35 / +0.34 with the heading kept, experiments/
 # results/pretrain_gpu_h200_mirror_yaw_anchors2/reference_speed_hold03/), so the stages on top
 # of it take these from the base unless a --set names them.
-REFERENCE_ANCHORING = ("anchor_phase", "anchors_per_cycle", "hold_heading_max_rad")
+REFERENCE_ANCHORING = ("anchor_phase", "anchors_per_cycle", "hold_heading_max_rad", "hold_progress_max_m")
 # How a commanded speed factor reaches the base's reference (clip rate and stride): a base trained
 # with the stride scaled (reference_stride_share 1) falls in 39-100% of the episodes when its
 # speed-ups come through the clip's rate instead (experiments/results/pretrain_gpu_h100_stride_share/
