@@ -1,7 +1,8 @@
 """How well could a base policy follow the person if its reference were commanded perfectly?
 
     python experiments/command_oracle.py [--policy PATH] [--rates 0.6 1.2] [--yaw-rates -0.4 0.4]
-        [--gains 0.5 1] [--force-cap N] [--dr] [--anchors-per-cycle N] [--hold-heading RAD] [--stride-share S]
+        [--gains 0.5 1] [--force-cap N] [--perturb-set KEY=VALUE ...] [--dr] [--anchors-per-cycle N]
+        [--hold-heading RAD] [--hold-progress M] [--stride-share S]
         [--mirror] [--net] [--decoder PATH] [--push STEPS]
         [--episodes 100] [--steps 165] [--seed 0] [--out-dir DIR] [--tiny]
 
@@ -26,7 +27,11 @@ issue's target keeps >= 90% of the pre-trained policy's return there.
 the same draws for every row and its twin): whether a result holds on robots unlike the nominal
 one, as a real one is.
 `--force-cap N` caps the hand's force at N newtons (perturb.feedback_force_n = [N, N]; default:
-the residual preset's 30 N), as the residual runs with a lower cap do. `--anchors-per-cycle 2`
+the residual preset's 30 N), as the residual runs with a lower cap do. `--perturb-set KEY=VALUE`
+(repeatable) then sets any field of the perturbation config: another person, e.g.
+feedback_arm_relative=true feedback_stiffness=6 feedback_damping=3.
+`--hold-progress M` keeps up to M metres of the reference's lead along its heading across each
+re-anchoring (episode.hold_progress_max_m); unset, the base's own. `--anchors-per-cycle 2`
 re-anchors the reference twice per cycle (episode.anchors_per_cycle); unset, the base's own.
 `--hold-heading RAD` keeps up to RAD of the reference-minus-robot heading error across each
 re-anchoring (episode.hold_heading_max_rad); unset, the base's own. With 0 a yaw command is reset
@@ -91,6 +96,8 @@ def add_command_args(p) -> None:
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
     p.add_argument("--dr", action="store_true",
                    help="domain randomisation on in every episode (mass, friction, motor strength, latency; default off)")
+    p.add_argument("--perturb-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a field of the episodes' PerturbConfig (repeatable, after --force-cap), e.g. feedback_arm_relative=true")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
 
@@ -135,12 +142,15 @@ def parse_args(argv=None):
 def command_env_config(a, pol):
     """(the follow evaluation's EnvConfig before follow_env_config, the force cap in N) for the
     flags of add_command_args, the anchoring ones filled from the policy's own where unset."""
+    from mjx_guidedog import config as config_lib
     from mjx_guidedog.stages.residual import residual_env
 
     pt.own_episode_settings(a, pol, pt.ANCHORING_FLAGS)  # as the base was trained
     cfg = residual_env(dr=False)
     if a.force_cap is not None:
         cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(a.force_cap,) * 2))
+    if a.perturb_set:  # another person (checked as the flag's: an unknown key or a bad value is one line)
+        cfg = dataclasses.replace(cfg, perturb=config_lib.override(cfg.perturb, a.perturb_set, "--perturb-set"))
     cfg = dataclasses.replace(cfg, episode=dataclasses.replace(
         cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates),
         **pt.anchoring_settings(a)))
@@ -253,7 +263,8 @@ def main(argv=None) -> int:
              *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}`; {a.episodes} episodes of {a.steps} control steps: 1 s walking, then "
              f"up to 4 s of one reactive feedback intent (the residual preset's forces, capped at {cap:g} N, DR {'on' if a.dr else 'off'}, "
-             f"{a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error, "
+             f"{a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error"
+             f" and {a.hold_progress_max_m:g} m of lead along it, " + "".join(f"{kv}, " for kv in a.perturb_set) +
              f"start phase {'uniform over the whole cycle' if a.mirror else 'the env default'}, deterministic "
              f"policy, seed {a.seed}, the same episodes for every row). Command ranges: clip rate {a.rates[0]:g}-"
              f"{a.rates[1]:g}" + (f" (speed factor: clip rate k^{1 - a.reference_stride_share:g}, stride "
@@ -292,7 +303,8 @@ def main(argv=None) -> int:
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall,
          "policy": pt.repo_path(a.policy), "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "rates": a.rates,
          "yaw_rates": a.yaw_rates, "gains": a.gains, "force_cap_n": cap, "anchors_per_cycle": a.anchors_per_cycle,
-         "hold_heading_max_rad": a.hold_heading_max_rad, "reference_stride_share": a.reference_stride_share,
+         "hold_heading_max_rad": a.hold_heading_max_rad, "hold_progress_max_m": a.hold_progress_max_m,
+         "reference_stride_share": a.reference_stride_share, "perturb_set": a.perturb_set,
          "net_of_base_twin": a.net, "dr": a.dr, "decoder": pt.repo_path(a.decoder) if a.decoder else None, "push_steps": a.push, "results": results,
          "random_push": pushes}, indent=2))
     print(f"wrote {a.out_dir / 'command_oracle.md'} ({wall:.0f} s)")

@@ -175,16 +175,18 @@ def repo_path(path: Path) -> str:
 
 
 # add_anchoring_args' episode fields: how the reference is anchored and reached
-ANCHORING_FLAGS = ("anchors_per_cycle", "hold_heading_max_rad", "reference_stride_share")
+ANCHORING_FLAGS = ("anchors_per_cycle", "hold_heading_max_rad", "hold_progress_max_m", "reference_stride_share")
 
 
 def add_anchoring_args(p) -> None:
-    """--anchors-per-cycle, --hold-heading and --stride-share, stored under their episode field
-    names (unset: None, for own_episode_settings to fill with the policy's own)."""
+    """--anchors-per-cycle, --hold-heading, --hold-progress and --stride-share, stored under their
+    episode field names (unset: None, for own_episode_settings to fill with the policy's own)."""
     p.add_argument("--anchors-per-cycle", type=int, default=None,
                    help="episode.anchors_per_cycle (>= 1; default: the policy's own)")
     p.add_argument("--hold-heading", dest="hold_heading_max_rad", type=float, default=None,
                    help="episode.hold_heading_max_rad (rad in [0, pi]; default: the policy's own)")
+    p.add_argument("--hold-progress", dest="hold_progress_max_m", type=float, default=None,
+                   help="episode.hold_progress_max_m (m in [0, 0.5]; default: the policy's own)")
     p.add_argument("--stride-share", dest="reference_stride_share", type=float, default=None,
                    help="episode.reference_stride_share: of a speed factor k, k^S goes to the stride and "
                         "k^(1-S) to the clip's rate (0-1; default: the policy's own)")
@@ -201,6 +203,8 @@ def check_anchoring_args(p, a) -> None:
         p.error("--anchors-per-cycle must be >= 1")
     if a.hold_heading_max_rad is not None and not 0.0 <= a.hold_heading_max_rad <= math.pi:
         p.error("--hold-heading must be in [0, pi] rad")
+    if a.hold_progress_max_m is not None and not 0.0 <= a.hold_progress_max_m <= 0.5:
+        p.error("--hold-progress must be in [0, 0.5] m (half the episode's 1 m root position error)")
     if a.reference_stride_share is not None and not 0.0 <= a.reference_stride_share <= 1.0:
         p.error("--stride-share must be in [0, 1]")
 

@@ -1,7 +1,7 @@
 """Can a pre-trained policy walk at another speed when its reference motion is played faster or slower?
 
     python experiments/reference_speed.py [--policy PATH] [--rates 0.6 0.8 1.0 1.2]
-        [--yaw-rates -0.4 0 0.4] [--stride-share S] [--anchors-per-cycle N] [--hold-heading RAD]
+        [--yaw-rates -0.4 0 0.4] [--stride-share S] [--anchors-per-cycle N] [--hold-heading RAD] [--hold-progress M]
         [--episodes 100] [--steps 300] [--seed 0] [--out-dir DIR] [--tiny]
 
 Following the person (issue: fine-tuning) means walking slower when pulled back and faster when
@@ -27,6 +27,8 @@ here before the option. `--anchors-per-cycle N` re-anchors the reference N times
 the reference-minus-robot heading error across each re-anchoring (episode.hold_heading_max_rad;
 default: the policy's own): with 0 every re-anchoring resets the turning reference's heading to
 the robot's, so the more re-anchorings per cycle, the less the reference ever gets ahead.
+`--hold-progress M` does the same for the reference's lead along its heading
+(episode.hold_progress_max_m, m; default: the policy's own).
 
 Outputs in OUT_DIR: reference_speed.md (command, machine, device, wall time, table),
 reference_speed.png (forward speed and falls vs the reference speed; yaw rate and falls vs the
@@ -160,7 +162,7 @@ def main(argv=None) -> int:
              *pt.run_header(machine, device, wall),
              f"Policy `{shown}`; clip `{src_path.name}` {how}; "
              f"{a.episodes} episodes x {a.steps} control steps per rate, no perturbation, DR off, deterministic "
-             f"policy, seed {a.seed}, {a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error (experiments/reference_speed.py). Walking: reached the step limit at a mean "
+             f"policy, seed {a.seed}, {a.anchors_per_cycle} re-anchoring(s) per cycle keeping up to {a.hold_heading_max_rad:g} rad of heading error and {a.hold_progress_max_m:g} m of lead along it (experiments/reference_speed.py). Walking: reached the step limit at a mean "
              "forward speed within 20% of the reference's.", "",
              "| rate | reference speed (m/s) | robot forward speed (m/s) | fell | episode length (steps) | walking |",
              "|---|---|---|---|---|---|"]
@@ -180,7 +182,8 @@ def main(argv=None) -> int:
     (a.out_dir / "reference_speed.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, "policy": shown,
          "episodes": a.episodes, "steps": a.steps, "seed": a.seed, "anchors_per_cycle": a.anchors_per_cycle,
-         "hold_heading_max_rad": a.hold_heading_max_rad, "stride_share": a.reference_stride_share, "rows": rows,
+         "hold_heading_max_rad": a.hold_heading_max_rad, "hold_progress_max_m": a.hold_progress_max_m,
+         "stride_share": a.reference_stride_share, "rows": rows,
          "yaw_rows": yaw_rows}, indent=2))
     print(f"wrote {a.out_dir / 'reference_speed.md'} ({wall:.0f} s)")
     return 0

@@ -418,6 +418,7 @@ def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
     actor, normalizer, meta = checkpoint.load_policy(pt.WALKING)
     meta["env"]["episode"]["anchors_per_cycle"] = 2
     meta["env"]["episode"]["reference_stride_share"] = 1.0
+    meta["env"]["episode"]["hold_progress_max_m"] = 0.1
     two = tmp_path / "anchors2.msgpack"
     checkpoint.save_policy(two, actor, normalizer, meta)
     r = _script("command_oracle.py", "--tiny", "--policy", two, "--episodes", 2, "--steps", 40, "--mirror",
@@ -425,7 +426,7 @@ def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((tmp_path / "co" / "command_oracle.json").read_text())
     assert res["anchors_per_cycle"] == 2 and res["hold_heading_max_rad"] == 0.0  # the policy's own
-    assert res["reference_stride_share"] == 1.0
+    assert res["reference_stride_share"] == 1.0 and res["hold_progress_max_m"] == 0.1
     assert "(speed factor: clip rate k^0, stride k^1)" in (tmp_path / "co" / "command_oracle.md").read_text()
     # --mirror: the mirror image alone and with the oracle's commands, a different policy in the same episodes
     res = res["results"]
@@ -440,15 +441,16 @@ def test_experiment_scripts_keep_the_policys_own_anchoring(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((out / "reference_speed.json").read_text())
     assert res["anchors_per_cycle"] == 2 and res["hold_heading_max_rad"] == 0.0  # the policy's own
-    assert res["stride_share"] == 1.0
+    assert res["stride_share"] == 1.0 and res["hold_progress_max_m"] == 0.1
     out = tmp_path / "rs_set"
     r = _script("reference_speed.py", "--tiny", "--policy", two, "--rates", "1.0", "--yaw-rates", "--anchors-per-cycle", "1",
-                "--hold-heading", "0.3", "--stride-share", "0", "--out-dir", out)
+                "--hold-heading", "0.3", "--hold-progress", "0", "--stride-share", "0", "--out-dir", out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     res = json.loads((out / "reference_speed.json").read_text())
     assert res["anchors_per_cycle"] == 1 and res["hold_heading_max_rad"] == 0.3 and res["stride_share"] == 0.0
+    assert res["hold_progress_max_m"] == 0.0
     assert "keeping up to 0.3 rad of heading error" in (out / "reference_speed.md").read_text()
-    for bad in (["--anchors-per-cycle", "0"], ["--hold-heading", "4"], ["--stride-share", "-1"]):
+    for bad in (["--anchors-per-cycle", "0"], ["--hold-heading", "4"], ["--hold-progress", "0.6"], ["--stride-share", "-1"]):
         r = _script("reference_speed.py", "--tiny", *bad, "--out-dir", tmp_path / "x")
         assert r.returncode == 2 and bad[0] in r.stderr and not (tmp_path / "x").exists()
 
@@ -487,10 +489,11 @@ def test_command_oracle_tiny(tmp_path):
     assert "Command: `python experiments/command_oracle.py --tiny" in md and len(_rows(md)) == 3
     assert _png_ok(out / "command_oracle.png")
     # --net: every row's motion net of the base alone in the force-free twin of the same episodes
-    r = _script("command_oracle.py", "--tiny", "--net", "--hold-heading", "0.3", "--out-dir", tmp_path / "net")
+    r = _script("command_oracle.py", "--tiny", "--net", "--hold-heading", "0.3", "--perturb-set", "feedback_arm_relative=true",
+                "--out-dir", tmp_path / "net")
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     net = json.loads((tmp_path / "net" / "command_oracle.json").read_text())
-    assert net["net_of_base_twin"] and net["hold_heading_max_rad"] == 0.3
+    assert net["net_of_base_twin"] and net["hold_heading_max_rad"] == 0.3 and net["perturb_set"] == ["feedback_arm_relative=true"]
     base = net["results"]["base"]
     shown = [n for n in ("pull_back", "push_forward", "twist_left", "twist_right") if base[f"{n}_episodes"]]
     assert shown and all(0.0 <= s["net_followed_rate"] <= 1.0 for s in net["results"].values())
