@@ -569,6 +569,21 @@ def test_reference_command_equals_the_fixed_rate_reference():
     assert EpisodeConfig(reference_command=True, reference_rate=(1.1, 1.2)).validate() is not None
 
 
+def _reference_across_the_wrap(env, step, s):
+    """Step the clip's replayed actions until the next re-anchoring (at most 40 steps): (the state
+    after it, the reference at that clip time under the anchor before and after it)."""
+    for _ in range(40):
+        ex = s.info["env"]
+        s = step(s, _replay_action(env, s))
+        assert not float(s.done)
+        if int(s.info["env"].anchor.cycle) > int(ex.anchor.cycle):
+            break
+    else:
+        pytest.fail("no cycle wrap in 40 steps")
+    t = env.clip_time(s.info["env"], s.info["steps"])
+    return s, env.reference(ex, t), env.reference(s.info["env"], t)
+
+
 def test_hold_progress_keeps_the_reference_lead_along_its_heading_up_to_its_bound():
     """episode.hold_progress_max_m: at the re-anchoring the reference keeps up to the bound of its
     lead on the robot along the reference heading, and still snaps onto the robot sideways; 0 (the
@@ -585,17 +600,7 @@ def test_hold_progress_keeps_the_reference_lead_along_its_heading_up_to_its_boun
         s = jax.jit(lambda k: env.reset(k, start_phase=0.0))(jax.random.PRNGKey(0))
         q = s.pipeline_state.qpos
         s = s.replace(pipeline_state=s.pipeline_state.replace(qpos=q.at[0].add(-0.2).at[1].add(0.1)))
-        for _ in range(40):
-            ex = s.info["env"]
-            s = step(s, _replay_action(env, s))
-            assert not float(s.done)
-            if int(s.info["env"].anchor.cycle) > int(ex.anchor.cycle):
-                break
-        else:
-            pytest.fail("no cycle wrap in 40 steps")
-        new = s.info["env"]
-        t = env.clip_time(new, s.info["steps"])
-        before, after = env.reference(ex, t), env.reference(new, t)
+        s, before, after = _reference_across_the_wrap(env, step, s)
         robot = np.asarray(s.pipeline_state.qpos[:2])
         yaw = float(Q.yaw(before.root_quat))
         along, side = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
@@ -625,17 +630,8 @@ def test_hold_heading_keeps_the_reference_heading_error_up_to_its_bound(yaw_rate
         q = s.pipeline_state.qpos
         s = s.replace(pipeline_state=s.pipeline_state.replace(
             qpos=q.at[3:7].set(Q.mul(Q.from_yaw(jnp.float32(0.2)), q[3:7]))))
-        for _ in range(40):
-            ex = s.info["env"]
-            s = step(s, _replay_action(env, s))
-            assert not float(s.done)
-            if int(s.info["env"].anchor.cycle) > int(ex.anchor.cycle):
-                break
-        else:
-            pytest.fail("no cycle wrap in 40 steps")
+        s, before, after = _reference_across_the_wrap(env, step, s)
         new = s.info["env"]
-        t = env.clip_time(new, s.info["steps"])
-        before, after = env.reference(ex, t), env.reference(new, t)
         np.testing.assert_allclose(new.anchor.robot_xy, s.pipeline_state.qpos[:2], atol=1e-6)
         # heading error (reference minus robot) before the wrap, and what the wrap kept of it
         err = float(Q.yaw(before.root_quat) - Q.yaw(s.pipeline_state.qpos[3:7]))
