@@ -896,7 +896,7 @@ def test_the_stages_on_a_base_take_its_reference_anchoring(base_policy, tmp_path
 
     actor, norm, meta = checkpoint.load_policy(base_policy)
     meta["env"]["episode"].update(anchors_per_cycle=2, hold_heading_max_rad=0.3, anchor_phase=0.25,
-                                  reference_stride_share=1.0)
+                                  reference_stride_share=1.0, hold_progress_max_m=0.15)
     two = tmp_path / "anchors2.msgpack"
     checkpoint.save_policy(two, actor, norm, meta)
 
@@ -906,9 +906,12 @@ def test_the_stages_on_a_base_take_its_reference_anchoring(base_policy, tmp_path
 
     ep = episode()
     assert (ep.anchors_per_cycle, ep.hold_heading_max_rad, ep.anchor_phase, ep.reference_stride_share) == (2, 0.3, 0.25, 1.0)
+    assert ep.hold_progress_max_m == 0.15
     ep = episode("--set", "env.episode.anchors_per_cycle=1", "--set", "env.episode.hold_heading_max_rad=0.0",
-                 "--set", "env.episode.reference_stride_share=0.5")
+                 "--set", "env.episode.reference_stride_share=0.5", "--set", "env.episode.hold_progress_max_m=0")
     assert (ep.anchors_per_cycle, ep.hold_heading_max_rad, ep.anchor_phase, ep.reference_stride_share) == (1, 0.0, 0.25, 0.5)
+    assert ep.hold_progress_max_m == 0.0
     _, cfg = train.resolve_config(train.build_parser().parse_args(["--stage", stage, "--init", str(base_policy)]))
     ep = cfg.env.episode  # a default base
     assert ep.anchors_per_cycle == 1 and ep.hold_heading_max_rad == 0.0 and ep.reference_stride_share == 0.0
+    assert ep.hold_progress_max_m == 0.0
