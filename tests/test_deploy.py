@@ -281,6 +281,57 @@ def test_hold_heading_export_matches_mjx_across_the_wrap(binary, tmp_path):
     np.testing.assert_array_equal(np.loadtxt(tmp_path / "old.csv", delimiter=",", ndmin=2), c_snap)
 
 
+def test_anchoring_export_matches_mjx_across_the_wraps(binary, tmp_path):
+    """episode.anchors_per_cycle, anchor_phase and hold_progress_max_m reach the C loop through the
+    export: 24 steps from phase 0 with two re-anchorings per cycle from phase 0.25 (at steps 5 and
+    15) and the reference's lead kept up to 0.5 m agree with the MJX env run with them, in the
+    observation and the root-pose reward. With the lead dropped the root-pose reward is higher
+    after the first re-anchoring (the quiet actor stands, so the reference runs ahead of it) and
+    the observation is the same (its future frames are relative to the reference's own root). An
+    export from before the fields runs as 1 / 0 / 0."""
+    import dataclasses
+
+    from mjx_guidedog.env import GuideDogEnv
+
+    ep = dataclasses.replace(EnvConfig().episode, anchors_per_cycle=2, anchor_phase=0.25)
+    cfgs = {"kept": dataclasses.replace(EnvConfig(), episode=dataclasses.replace(ep, hold_progress_max_m=0.5)),
+            "dropped": dataclasses.replace(EnvConfig(), episode=ep)}
+    runs = {}
+    for name, c in cfgs.items():
+        ckpt = tmp_path / f"{name}.msgpack"
+        checkpoint.save_policy(ckpt, _actor(0, 0.1), _normalizer(0), _meta(c))  # the quiet actor
+        exp = tmp_path / name
+        assert export.main(["--checkpoint", str(ckpt), "--out", str(exp)]) == 0
+        got = json.loads((exp / "export.json").read_text())["episode"]
+        assert (got["anchors_per_cycle"], got["anchor_phase"], got["hold_progress_max_m"]) == (2, 0.25, 0.5 if name == "kept" else 0)
+        r = _run(binary, "--export", exp, "--steps", 24, "--start-phase", "0", "--obs-out", tmp_path / f"o{name}.csv",
+                 "--csv", tmp_path / f"r{name}.csv")
+        assert r.returncode == 0, r.stderr
+        runs[name] = np.loadtxt(tmp_path / f"o{name}.csv", delimiter=",", ndmin=2)
+        runs[name + "_pose"] = np.genfromtxt(tmp_path / f"r{name}.csv", delimiter=",", names=True)["r_root_pose"]
+    pol = policy.load(tmp_path / "kept.msgpack")
+    env = GuideDogEnv(cfgs["kept"])
+    assert pol.env_config == cfgs["kept"]
+    s = jax.jit(lambda k: env.reset(k, start_phase=0.0))(jax.random.PRNGKey(0))
+    step, act = jax.jit(env.step), jax.jit(pol.act)
+    n = len(runs["kept"]) - 1
+    assert n == 24, "the policy fell: pick a quieter one"
+    for k in range(n):
+        s = step(s, act(s.obs))
+        np.testing.assert_allclose(runs["kept"][k + 1], np.asarray(s.obs), atol=3e-4, rtol=0, err_msg=str(k))
+        assert runs["kept_pose"][k] == pytest.approx(float(s.metrics["reward/root_pose"]), abs=5e-5), k
+    first = 5  # the step that re-anchors at phase 0.25 (clip time 5 x 0.033 s > 0.158 s)
+    np.testing.assert_allclose(runs["kept"], runs["dropped"], atol=1e-9)
+    np.testing.assert_allclose(runs["kept_pose"][:first - 1], runs["dropped_pose"][:first - 1], atol=1e-9)
+    assert np.all(runs["kept_pose"][first:] < runs["dropped_pose"][first:] - 0.01)
+    _edit_json(tmp_path / "dropped", lambda d: [d["episode"].pop(k) for k in ("anchors_per_cycle", "anchor_phase", "hold_progress_max_m")])
+    r = _run(binary, "--export", tmp_path / "dropped", "--steps", 24, "--start-phase", "0", "--obs-out", tmp_path / "old.csv",
+             "--csv", tmp_path / "rold.csv")
+    assert r.returncode == 0, r.stderr
+    old = np.genfromtxt(tmp_path / "rold.csv", delimiter=",", names=True)["r_root_pose"]
+    assert np.abs(old - runs["dropped_pose"]).max() > 0.01  # one re-anchoring per cycle, at the wrap
+
+
 # --------------------------------------------------------------------------- run, CSV, gait
 def test_run_cli_writes_csv_and_summary(bundles, tmp_path):
     exp = bundles["quiet"][1]

@@ -574,6 +574,9 @@ typedef struct {
   int max_steps;
   double max_root_pos_error, max_root_rot_error, joint_limit_margin, trunk_clearance, link_clearance, max_joint_vel;
   double hold_heading_max_rad; /* episode.hold_heading_max_rad: heading error kept at the wrap */
+  double hold_progress_max_m;  /* episode.hold_progress_max_m: the reference's lead kept along its heading */
+  double anchor_phase;         /* episode.anchor_phase: where in the cycle the reference re-anchors */
+  int anchors_per_cycle;       /* episode.anchors_per_cycle */
   /* gait */
   double gait_gain, gait_mask[3], gait_mass;
   /* files */
@@ -771,6 +774,10 @@ static void load_export(const char *dir, Export *e, int need_model) {
   /* optional (exports before it re-anchor the heading too, as their policies were trained) */
   const gj_value *epi = field(r, "episode", GJ_OBJECT);
   e->hold_heading_max_rad = gj_get(epi, "hold_heading_max_rad") ? nonneg_field(r, "episode.hold_heading_max_rad") : 0.0;
+  e->hold_progress_max_m = gj_get(epi, "hold_progress_max_m") ? nonneg_field(r, "episode.hold_progress_max_m") : 0.0;
+  e->anchor_phase = gj_get(epi, "anchor_phase") ? nonneg_field(r, "episode.anchor_phase") : 0.0;
+  if (e->anchor_phase >= 1.0) die(EXIT_INPUT, "%s: field 'episode.anchor_phase' must be in [0, 1), got %g", g_json_path, e->anchor_phase);
+  e->anchors_per_cycle = gj_get(epi, "anchors_per_cycle") ? (int)int_field(r, "episode.anchors_per_cycle", 1, 64) : 1;
   e->gait_gain = nonneg_field(r, "gait.gain");
   nums_field(r, "gait.mask", e->gait_mask, 3);
   e->gait_mass = pos_field(r, "gait.mass_kg");
@@ -1148,10 +1155,16 @@ typedef struct {
   double ref_torque[NJ], ref_height;
 } Episode;
 
+/* GuideDogEnv._anchor_cycle: the anchor period t is in (it changes each time the clip's phase
+   passes anchor_phase + k / anchors_per_cycle). */
+static double anchor_cycle(const Episode *ep, double t) {
+  return floor((t / ep->c->duration - ep->e->anchor_phase) * ep->e->anchors_per_cycle);
+}
+
 static void set_anchor(Episode *ep, const double *qpos, double t) {
   RefFrame f;
   frame_at(ep->c, t, &f);
-  ep->anchor.cycle = floor(t / ep->c->duration);
+  ep->anchor.cycle = anchor_cycle(ep, t);
   ep->anchor.robot_xy[0] = qpos[0];
   ep->anchor.robot_xy[1] = qpos[1];
   ep->anchor.clip_xy[0] = f.pos[0];
@@ -1330,9 +1343,18 @@ static void episode_step(Episode *ep, const double action[NJ], const Gait *gait,
   /* 4. reference, re-anchored at each cycle wrap */
   ep->steps++;
   double t = ep->t0 + ep->steps * e->ctrl_dt;
-  if (floor(t / ep->c->duration) > ep->anchor.cycle) {
+  if (anchor_cycle(ep, t) > ep->anchor.cycle) {
     double held = ep->anchor.dyaw; /* not turning here: the reference heading offset goes on */
+    RefFrame old;
+    reference(ep, t, &old); /* under the anchor before this one */
     set_anchor(ep, qpos, t);
+    if (e->hold_progress_max_m > 0) { /* GuideDogEnv.step: keep up to the bound of the lead along the heading */
+      double yaw = q_yaw(old.quat), along[2] = {cos(yaw), sin(yaw)}, h = e->hold_progress_max_m;
+      double lead = (old.pos[0] - qpos[0]) * along[0] + (old.pos[1] - qpos[1]) * along[1];
+      lead = lead > h ? h : (lead < -h ? -h : lead);
+      ep->anchor.robot_xy[0] += lead * along[0];
+      ep->anchor.robot_xy[1] += lead * along[1];
+    }
     if (e->hold_heading_max_rad > 0) { /* GuideDogEnv.step: keep up to the bound of the error */
       double err = held - ep->anchor.dyaw, h = e->hold_heading_max_rad;
       err = atan2(sin(err), cos(err));

@@ -180,8 +180,10 @@ class EpisodeConfig:
     # speed error each anchor period (0.31 s with 2 per cycle), so the only pull toward the
     # reference's speed is the root-velocity term (0.1 x exp(-2 e)): a base trained over speed
     # factors 0.6-1.2 walks 0.67-0.86 m/s whatever its reference (experiments/results/
-    # pretrain_gpu_h100_stride_share/). > 0 lets a lag grow to this bound, which shows in the
-    # observation's future frames and costs root-pose reward. Lateral error still re-anchors.
+    # pretrain_gpu_h100_stride_share/). > 0 lets a lag grow to this bound, and it costs root-pose
+    # reward for as long as it lasts. The observation does not show it (its future frames are
+    # relative to the reference's own root), so what a policy can learn from it is to match the
+    # reference's speed, not to make up a lead. Lateral error still re-anchors.
     hold_progress_max_m: float = 0.0
     max_root_pos_error: float = 1.0  # m
     max_root_rot_error: float = 1.5707963  # rad (pi/2)
