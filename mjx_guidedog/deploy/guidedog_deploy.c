@@ -1340,7 +1340,7 @@ static void episode_step(Episode *ep, const double action[NJ], const Gait *gait,
   }
   memcpy(ep->prev_target, q_new, sizeof q_new);
   const double *qpos = d->qpos, *qvel = d->qvel;
-  /* 4. reference, re-anchored at each cycle wrap */
+  /* 4. reference, re-anchored at each of the cycle's anchor phases (anchor_phase + k / anchors_per_cycle) */
   ep->steps++;
   double t = ep->t0 + ep->steps * e->ctrl_dt;
   if (anchor_cycle(ep, t) > ep->anchor.cycle) {
