@@ -88,8 +88,8 @@ def parse_args(argv=None):
 
 def make_run(force_cap: float, speed: float, lag: float, arm_tau: float | None = None, arm_relative: bool = False,
              stiffness: float | None = None, damping: float | None = None):
-    """({intent id: jitted run(kind, share, delay, gain, dv_max)}, control step (s), the arm filter
-    used (s)): each run gives (mean |F| (N) over the feedback's steps, the feedback's length (s)),
+    """({intent id: jitted run(kind, share, delay, gain, dv_max)}, control step (s), the hand's
+    PerturbConfig as used): each run gives (mean |F| (N) over the feedback's steps, the feedback's length (s)),
     vmapped over its five arrays; kind indexes FOLLOWERS, gain is the admittance's b (N s/m) or the tracker's K (1/s).
     One perturber per intent (its feedback_intents, static), so the hand's change is the env's own;
     arm_tau (s) replaces the fine-tuning stages' arm filter (None: theirs); arm_relative sets

@@ -244,8 +244,8 @@ class Perturber:
                 # at 0.4 m/s, 60 N/m, 0.5 s) however well the robot follows
                 # (experiments/results/force_floor/)
                 unlagged = handle_xy + c.feedback_arm_tau_s * velocity_xy
-                hand_pos = jnp.where(fiv.active & ~fstart, hand_pos + hand_vel * dt, unlagged)
                 held = fiv.active & ~fstart
+                hand_pos = jnp.where(held, hand_pos + hand_vel * dt, unlagged)
                 fh = jnp.where(held, fb.arm_hand + alpha * (hand_pos - fb.arm_hand), handle_xy)
                 arm.update(arm_hand=fh, arm_hand_vel=jnp.where(held, (fh - fb.arm_hand) / dt, velocity_xy))
             else:
