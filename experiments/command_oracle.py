@@ -96,8 +96,7 @@ def add_command_args(p) -> None:
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (165 = 1 s + 4 s feedback)")
     p.add_argument("--dr", action="store_true",
                    help="domain randomisation on in every episode (mass, friction, motor strength, latency; default off)")
-    p.add_argument("--perturb-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="a field of the episodes' PerturbConfig (repeatable, after --force-cap), e.g. feedback_arm_relative=true")
+    pt.add_perturb_set_arg(p, "the episodes' (after --force-cap)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=None)
 
@@ -142,7 +141,6 @@ def parse_args(argv=None):
 def command_env_config(a, pol):
     """(the follow evaluation's EnvConfig before follow_env_config, the force cap in N) for the
     flags of add_command_args, the anchoring ones filled from the policy's own where unset."""
-    from mjx_guidedog import config as config_lib
     from mjx_guidedog.stages.residual import residual_env
 
     pt.own_episode_settings(a, pol, pt.ANCHORING_FLAGS)  # as the base was trained
@@ -150,7 +148,7 @@ def command_env_config(a, pol):
     if a.force_cap is not None:
         cfg = dataclasses.replace(cfg, perturb=dataclasses.replace(cfg.perturb, feedback_force_n=(a.force_cap,) * 2))
     if a.perturb_set:  # another person (checked as the flag's: an unknown key or a bad value is one line)
-        cfg = dataclasses.replace(cfg, perturb=config_lib.override(cfg.perturb, a.perturb_set, "--perturb-set"))
+        cfg = dataclasses.replace(cfg, perturb=pt.with_perturb_set(cfg.perturb, a.perturb_set))
     cfg = dataclasses.replace(cfg, episode=dataclasses.replace(
         cfg.episode, reference_command=True, reference_rate=tuple(a.rates), reference_yaw_rate=tuple(a.yaw_rates),
         **pt.anchoring_settings(a)))

@@ -64,8 +64,7 @@ def parse_args(argv=None):
                    help="an intent decoder file (experiments/intent_decoder.py): adds the base + its command alone")
     p.add_argument("--episodes", type=int, default=100, help="feedback episodes and push episodes per controller")
     p.add_argument("--arm-tau", type=float, default=None, help="perturb.feedback_arm_tau_s (s; default the presets')")
-    p.add_argument("--perturb-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="a field of the evaluation env's PerturbConfig (repeatable), e.g. feedback_arm_relative=true")
+    pt.add_perturb_set_arg(p, "the evaluation env's")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out-dir", type=Path, default=pt.HERE / "results" / "follow_compare")
     a = p.parse_args(argv)
@@ -127,11 +126,10 @@ def compare_env(env, arm_tau=None, classifier_input: bool = False, perturb_set=(
     the fine-tuning presets'), then the `perturb_set` assignments ('key=value' strings of
     PerturbConfig fields, checked as --perturb-set) and the classifier slot in the observation
     only when a fine-tuned policy, which reads it, is compared."""
-    from mjx_guidedog import config as config_lib
     from mjx_guidedog.env import FINETUNE_PERTURB, ObsConfig, RewardConfig
 
     tau = FINETUNE_PERTURB.feedback_arm_tau_s if arm_tau is None else arm_tau
-    perturb = config_lib.override(dataclasses.replace(env.perturb, feedback_arm_tau_s=tau), perturb_set, "--perturb-set")
+    perturb = pt.with_perturb_set(dataclasses.replace(env.perturb, feedback_arm_tau_s=tau), perturb_set)
     return dataclasses.replace(env, reward=RewardConfig(), obs=ObsConfig(classifier_input=classifier_input), perturb=perturb)
 
 

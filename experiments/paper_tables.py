@@ -209,6 +209,20 @@ def check_anchoring_args(p, a) -> None:
         p.error("--stride-share must be in [0, 1]")
 
 
+def add_perturb_set_arg(p, whose: str) -> None:
+    """--perturb-set KEY=VALUE (repeatable), stored as a.perturb_set: fields of `whose`
+    PerturbConfig, to evaluate controllers under another person without retraining them."""
+    p.add_argument("--perturb-set", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"a field of {whose} PerturbConfig (repeatable), e.g. feedback_arm_relative=true")
+
+
+def with_perturb_set(perturb, assignments):
+    """`perturb` with --perturb-set's 'key=value' assignments applied; an unknown key or a bad value
+    is a one-line error naming the flag."""
+    from mjx_guidedog import config as config_lib
+    return config_lib.override(perturb, assignments, "--perturb-set")
+
+
 def own_episode_settings(args, pol, names) -> None:
     """Fill each of `names` left unset (None) in `args` with the policy's own
     env_config.episode value. Why: a probe of a base trained with, e.g., two re-anchorings per
