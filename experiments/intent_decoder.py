@@ -249,7 +249,8 @@ def main(argv=None) -> int:
     lines = ["# An intent decoder trained off-line on follow episodes", "",
              *pt.run_header(machine, device, wall),
              f"Policy `{pt.repo_path(a.policy)}`; {a.episodes} follow-evaluation episodes of {a.steps} control steps "
-             f"(1 s walking, then up to 4 s of one reactive feedback intent, capped at {cap:g} N, DR {'on' if a.dr else 'off'}, start phases over "
+             f"(1 s walking, then up to 4 s of one reactive feedback intent, capped at {cap:g} N"
+             + "".join(f", {kv}" for kv in a.perturb_set) + f", DR {'on' if a.dr else 'off'}, start phases over "
              f"the whole cycle, seed {a.seed}), "
              f"{n_oracle} of them walked with the true intent's command (clip rate {a.rates[0]:g}-{a.rates[1]:g}, "
              f"yaw rate {a.yaw_rates[0]:+g} to {a.yaw_rates[1]:+g} rad/s), the rest by the policy alone. Decoder: the "
@@ -272,7 +273,7 @@ def main(argv=None) -> int:
     (a.out_dir / "intent_decoder.md").write_text("\n".join(lines))
     (a.out_dir / "intent_decoder.json").write_text(json.dumps(
         {"command": pt.command_line(), "machine": machine, "device": device, "wall_s": wall, **meta,
-         "episodes": a.episodes, "steps": a.steps, "hidden": a.hidden, "train_steps": a.train_steps,
+         "perturb_set": a.perturb_set, "episodes": a.episodes, "steps": a.steps, "hidden": a.hidden, "train_steps": a.train_steps,
          "batch": a.batch, "lr": a.lr, "train_counts": counts.tolist(), "curve": curve, "results": res}, indent=2))
     print(f"wrote {a.out_dir / 'intent_decoder.md'} ({wall:.0f} s)")
     return 0

@@ -516,7 +516,7 @@ def test_intent_decoder_tiny(tmp_path):
     from mjx_guidedog.agents import intent as intent_lib
 
     out = tmp_path / "id"
-    r = _script("intent_decoder.py", "--tiny", "--out-dir", out)
+    r = _script("intent_decoder.py", "--tiny", "--perturb-set", "feedback_stiffness=6", "--out-dir", out)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     _, meta = intent_lib.load_decoder(out / "decoder.msgpack")
     assert meta["window"] == 16 and meta["features"] == ["torque", "joint_vel", "imu"]
@@ -524,8 +524,9 @@ def test_intent_decoder_tiny(tmp_path):
     assert set(res["results"]) == {"all", "policy alone", "true intent's command"}
     assert sum(r["samples"] for k, r in res["results"].items() if k != "all") == res["results"]["all"]["samples"] > 0
     assert len(res["curve"]) == 20 and res["train_steps"] == 40  # 50 rounded down to 20 chunks of 2
+    assert res["perturb_set"] == ["feedback_stiffness=6"]  # the person the episodes were walked with
     md = (out / "intent_decoder.md").read_text()
-    assert "Command: `python experiments/intent_decoder.py --tiny" in md and _png_ok(out / "intent_decoder.png")
+    assert "Command: `python experiments/intent_decoder.py --tiny" in md and "N, feedback_stiffness=6, DR" in md and _png_ok(out / "intent_decoder.png")
     co = tmp_path / "co"
     r = _script("command_oracle.py", "--tiny", "--decoder", out / "decoder.msgpack", "--push", 40, "--dr", "--out-dir", co)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
