@@ -13,8 +13,8 @@ evaluated here, so the settings are compared on the episodes each run's own fina
 compare runs made with the same preset. Every input is checked before anything is written.
 
 Outputs in OUT_DIR: compare_runs.md (command, machine, the runs, the config differences, the
-tables), compare_runs.json, compare_runs.png (evaluation return, training episode return and
-length against env steps; one colour per setting, one line style per run).
+tables), compare_runs.json, compare_runs.png (evaluation return and forward speed, training episode
+return and length against env steps; one colour per setting, one line style per run).
 """
 
 from __future__ import annotations
@@ -36,6 +36,10 @@ from mjx_guidedog.errors import GuidedogInputError, cli_main  # noqa: E402
 FINAL = (("episode_return", "return", 2), ("episode_length", "length (steps)", 1), ("fell", "fell", 2),
          ("forward_speed", "forward speed (m/s)", 2))
 STYLES = ("-", "--", ":", "-.")
+# the curves: finetune_curves' and the evaluation's forward speed, where the pretrain runs that
+# stood but did not walk differ most from those that walked (a shuffle at 0.5-0.65 m/s against
+# the clip's 0.90)
+KEYS = fc.KEYS + (("eval_forward_speed", "evaluation forward speed (m/s)"),)
 
 
 def parse_args(argv=None):
@@ -70,7 +74,7 @@ def read_runs(items: list[tuple[str, str]]) -> dict:
     runs = {}
     for label, arg in items:
         d = Path(arg)
-        series = fc.read_run(arg, f"--run {label}={arg}")["series"]
+        series = fc.read_run(arg, f"--run {label}={arg}", KEYS)["series"]
         final = read_final(d)
         path = d / "config.json"
         try:
@@ -124,7 +128,7 @@ def plot(runs: dict, png: Path, title: str) -> None:
 
     from mjx_guidedog.metrics import save_figure
 
-    keys = [(k, t) for k, t in fc.KEYS if any(r["series"].get(k) for r in runs.values())]
+    keys = [(k, t) for k, t in KEYS if any(r["series"].get(k) for r in runs.values())]
     colors = {label: fc.COLORS[i % len(fc.COLORS)] for i, label in enumerate(dict.fromkeys(r["label"] for r in runs.values()))}
     fig, axes = plt.subplots(len(keys), 1, figsize=(8, 2.6 * len(keys)), sharex=True, squeeze=False)
     for ax, (k, ylabel) in zip(axes[:, 0], keys):

@@ -37,12 +37,13 @@ KEYS = (("eval_return", "evaluation return"), ("train_episode_return", "training
 COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
 
 
-def read_run(arg: str, what: str) -> dict:
-    """{key: [(env_steps, value), ...]} plus the run's config source, from DIR/metrics.jsonl."""
+def read_run(arg: str, what: str, keys=KEYS) -> dict:
+    """{key: [(env_steps, value), ...]} for each of `keys` ((metric, axis title) pairs) and
+    wall_time_s, plus the run's config source, from DIR/metrics.jsonl."""
     path = Path(arg) / "metrics.jsonl"
     if not path.is_file():
         raise GuidedogInputError(arg, f"{what}: no metrics.jsonl in this folder (give a run directory)")
-    series = {k: {} for k, _ in KEYS + (("wall_time_s", ""),)}
+    series = {k: {} for k, _ in tuple(keys) + (("wall_time_s", ""),)}
     try:
         for n, line in enumerate(path.read_text().splitlines(), 1):
             if not line.strip():
