@@ -29,7 +29,9 @@
 # two unread CPU fine-tune policies left the tree for it, then an unread CPU residual's weights:
 # 54.5 MB tracked; later that day, for the stride base's policy, two more unread CPU fine-tune
 # policies and a base that does not walk: 55.2 MB; later still, for the kept-lead base's policy,
-# the commanded chain's residual and fine-tune parameters: 54.5 MB). pip installs the slimmed wheels as they are.
+# the commanded chain's residual and fine-tune parameters: 54.5 MB; in a later session that day
+# 66.05 MB in all was refused, and for the base over the person's speeds the pre-RSI H100 policy
+# left: 55.5 MB tracked, 65.65 MB with .whl/, no room left). pip installs the slimmed wheels as they are.
 # each wheel by name (an empty .whl/ stops at the first): a .whl/ refilled without one (trimesh was
 # left out once) would fail only at import, after the device call has started
 for w in mujoco-4 mujoco_core mujoco_mjx brax ml_collections jaxopt trimesh tensorboardx; do
