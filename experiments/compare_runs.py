@@ -120,6 +120,11 @@ def by_label(runs: dict) -> dict:
     return out
 
 
+def plotted_keys(runs: dict) -> list:
+    """The (metric, axis title) pairs of KEYS that at least one run logged: one panel each."""
+    return [(k, t) for k, t in KEYS if any(r["series"].get(k) for r in runs.values())]
+
+
 def plot(runs: dict, png: Path, title: str) -> None:
     import matplotlib
 
@@ -128,7 +133,7 @@ def plot(runs: dict, png: Path, title: str) -> None:
 
     from mjx_guidedog.metrics import save_figure
 
-    keys = [(k, t) for k, t in KEYS if any(r["series"].get(k) for r in runs.values())]
+    keys = plotted_keys(runs)
     colors = {label: fc.COLORS[i % len(fc.COLORS)] for i, label in enumerate(dict.fromkeys(r["label"] for r in runs.values()))}
     fig, axes = plt.subplots(len(keys), 1, figsize=(8, 2.6 * len(keys)), sharex=True, squeeze=False)
     for ax, (k, ylabel) in zip(axes[:, 0], keys):
@@ -161,7 +166,7 @@ def main(argv=None) -> int:
              "Runs: " + ", ".join(f"{n} `{pt.repo_path(r['dir'])}`" for n, r in runs.items()) + ". "
              + pt.config_note(diffs, []), "", *tables(runs, settings), "", "![learning curves](compare_runs.png)", ""]
     pt.write_atomic(a.out_dir / "compare_runs.md", "\n".join(lines))
-    blob = {"command": pt.command_line(), "config_differences": diffs,
+    blob = {"command": pt.command_line(), "config_differences": diffs, "curves": [k for k, _ in plotted_keys(runs)],
             "runs": {n: {"label": r["label"], "dir": pt.repo_path(r["dir"]), "seed": r["config"]["seed"],
                          "env_steps": r["final"].get("env_steps"), "wall_time_s": r["final"].get("wall_time_s"),
                          "final": {k: r["final"][k] for k, _, _ in FINAL}} for n, r in runs.items()},

@@ -768,6 +768,8 @@ def test_compare_runs_from_committed_runs(tmp_path):
     assert "`train.total_env_steps` 60000000 in gait-s1 and none-s1, 32000000 in gait-s2." in md
     blob = json.loads((out / "compare_runs.json").read_text())
     assert blob["settings"]["none"]["runs"] == 1 and blob["runs"]["none-s1"]["seed"] == 1
+    # one panel per logged curve, the evaluation's forward speed among them
+    assert blob["curves"] == ["eval_return", "train_episode_return", "train_episode_length", "eval_forward_speed"]
     assert _png_ok(out / "compare_runs.png")
     bad = tmp_path / "bad"
     for args in ([f"a={given[0][1]}"], [f"a={given[0][1]}", f"b={given[0][1]}"], [f"a={given[0][1]}", f"b={tmp_path}"]):
