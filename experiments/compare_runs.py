@@ -125,7 +125,8 @@ def plotted_keys(runs: dict) -> list:
     return [(k, t) for k, t in KEYS if any(r["series"].get(k) for r in runs.values())]
 
 
-def plot(runs: dict, png: Path, title: str) -> None:
+def plot(runs: dict, keys: list, png: Path, title: str) -> None:
+    """One panel per (metric, axis title) of `keys` (plotted_keys), one line per run."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,7 +134,6 @@ def plot(runs: dict, png: Path, title: str) -> None:
 
     from mjx_guidedog.metrics import save_figure
 
-    keys = plotted_keys(runs)
     colors = {label: fc.COLORS[i % len(fc.COLORS)] for i, label in enumerate(dict.fromkeys(r["label"] for r in runs.values()))}
     fig, axes = plt.subplots(len(keys), 1, figsize=(8, 2.6 * len(keys)), sharex=True, squeeze=False)
     for ax, (k, ylabel) in zip(axes[:, 0], keys):
@@ -161,12 +161,13 @@ def main(argv=None) -> int:
     diffs = pt.config_differences({n: r["config"] for n, r in runs.items()})
     settings = by_label(runs)
     a.out_dir.mkdir(parents=True, exist_ok=True)
-    plot(runs, a.out_dir / "compare_runs.png", a.title)
+    keys = plotted_keys(runs)
+    plot(runs, keys, a.out_dir / "compare_runs.png", a.title)
     lines = [f"# {a.title}", "", *pt.run_header(pt.machine_description(), "none (reads finished runs)", time.time() - t0),
              "Runs: " + ", ".join(f"{n} `{pt.repo_path(r['dir'])}`" for n, r in runs.items()) + ". "
              + pt.config_note(diffs, []), "", *tables(runs, settings), "", "![learning curves](compare_runs.png)", ""]
     pt.write_atomic(a.out_dir / "compare_runs.md", "\n".join(lines))
-    blob = {"command": pt.command_line(), "config_differences": diffs, "curves": [k for k, _ in plotted_keys(runs)],
+    blob = {"command": pt.command_line(), "config_differences": diffs, "curves": [k for k, _ in keys],
             "runs": {n: {"label": r["label"], "dir": pt.repo_path(r["dir"]), "seed": r["config"]["seed"],
                          "env_steps": r["final"].get("env_steps"), "wall_time_s": r["final"].get("wall_time_s"),
                          "final": {k: r["final"][k] for k, _, _ in FINAL}} for n, r in runs.items()},
